@@ -1,0 +1,1 @@
+"""Environments of mvt_jax: one class per task, each written for ONE world (batch with vmap)."""

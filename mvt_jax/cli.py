@@ -1,0 +1,43 @@
+"""Command-line parsing shared by train.py and eval.py: --preset and --config.KEY=VALUE."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+
+@dataclasses.dataclass
+class Args:
+    preset: str
+    overrides: list[str]
+    rest: argparse.Namespace
+
+
+def parse(
+    argv: list[str] | None,
+    description: str,
+    presets: list[str],
+    default_preset: str = "quick",
+    add_arguments=None,
+) -> Args:
+    """Parses --preset and any number of --config.a.b=value (or --config.a.b value) overrides."""
+    parser = argparse.ArgumentParser(
+        description=description, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--preset", default=default_preset, choices=presets)
+    if add_arguments:
+        add_arguments(parser)
+    known, unknown = parser.parse_known_args(argv)
+    overrides, i = [], 0
+    while i < len(unknown):
+        item = unknown[i]
+        if not item.startswith("--config."):
+            parser.error(f"unrecognised argument {item!r} (overrides look like --config.KEY=VALUE)")
+        item = item[len("--config.") :]
+        if "=" not in item:
+            if i + 1 >= len(unknown):
+                parser.error(f"--config.{item} needs a value")
+            item, i = f"{item}={unknown[i + 1]}", i + 1
+        overrides.append(item)
+        i += 1
+    return Args(preset=known.preset, overrides=overrides, rest=known)

@@ -1,0 +1,137 @@
+"""Config plumbing shared by every stage: frozen dataclasses, dotted overrides, JSON round trips.
+
+Each stage keeps its own frozen dataclass with defaults next to its code (the environment's in
+envs/, the collector's in mvt_jax/data, ...). Frozen dataclasses are hashable, so a whole config
+can be a static argument of `jax.jit`. This module only knows how to edit, check and serialise
+them; it knows nothing about any stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from typing import Any, TypeVar
+
+C = TypeVar("C")
+
+
+def require(condition: bool, message: str) -> None:
+    """Raises ValueError(message) unless condition holds (config checks before any jit)."""
+    if not condition:
+        raise ValueError(message)
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _parse_scalar(text: str, kind: Any, key: str) -> Any:
+    if kind is bool:
+        lowered = text.strip().lower()
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"{key}: expected a boolean (true/false), got {text!r}")
+    if kind is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise ValueError(f"{key}: expected an integer, got {text!r}") from None
+    if kind is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise ValueError(f"{key}: expected a number, got {text!r}") from None
+    if kind is str:
+        return text
+    raise ValueError(f"{key}: cannot parse a value of type {kind} from the command line")
+
+
+def _parse_value(text: str, kind: Any, key: str) -> Any:
+    origin = typing.get_origin(kind)
+    if origin in (typing.Union, types.UnionType):
+        # Optional[X]: 'none' means None, anything else is parsed as X.
+        args = [a for a in typing.get_args(kind) if a is not type(None)]
+        if text.strip().lower() == "none":
+            return None
+        return _parse_value(text, args[0], key)
+    if origin is tuple:
+        args = typing.get_args(kind)
+        item = args[0]
+        parts = [p for p in text.strip("()[] ").split(",") if p.strip()]
+        return tuple(_parse_scalar(p.strip(), item, key) for p in parts)
+    if typing.get_origin(kind) is typing.Literal:
+        choices = typing.get_args(kind)
+        if text not in choices:
+            raise ValueError(f"{key}: expected one of {list(choices)}, got {text!r}")
+        return text
+    return _parse_scalar(text, kind, key)
+
+
+def field_names(cfg: Any, prefix: str = "") -> list[str]:
+    """All dotted leaf names of a (nested) config dataclass, for error messages and --help."""
+    names = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            names += field_names(value, prefix + f.name + ".")
+        else:
+            names.append(prefix + f.name)
+    return names
+
+
+def override(cfg: C, key: str, text: str) -> C:
+    """Returns cfg with the dotted field `key` set to `text` parsed as that field's type."""
+    head, _, rest = key.partition(".")
+    valid = {f.name for f in dataclasses.fields(cfg)}
+    if head not in valid:
+        raise ValueError(
+            f"unknown config field {key!r}; valid fields: {', '.join(field_names(cfg))}"
+        )
+    current = getattr(cfg, head)
+    if rest:
+        if not dataclasses.is_dataclass(current):
+            raise ValueError(f"config field {head!r} has no sub-field {rest!r}")
+        return dataclasses.replace(cfg, **{head: override(current, rest, text)})
+    if dataclasses.is_dataclass(current):
+        raise ValueError(f"config field {key!r} is a group; set one of its fields instead")
+    kind = _field_types(type(cfg))[head]
+    return dataclasses.replace(cfg, **{head: _parse_value(text, kind, key)})
+
+
+def apply_overrides(cfg: C, overrides: Iterable[str]) -> C:
+    """Applies 'a.b.c=value' strings in order (later ones win)."""
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"override {item!r} is not of the form key=value")
+        cfg = override(cfg, key.strip(), text)
+    return cfg
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A JSON-ready nested dict of a config dataclass (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def from_dict(cls: type[C], data: Mapping[str, Any]) -> C:
+    """Rebuilds a config dataclass from `to_dict` output; unknown keys are an error."""
+    hints = _field_types(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
+    kwargs = {}
+    for name, value in data.items():
+        kind = hints[name]
+        if dataclasses.is_dataclass(kind):
+            kwargs[name] = from_dict(kind, value)
+        elif typing.get_origin(kind) is tuple:
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)

@@ -1,0 +1,63 @@
+"""Dataset files: arrays in one .npz, metadata (config, seed, checksum) in a .json beside it.
+
+Both are written to a temporary name and renamed into place, so a crash never leaves a half-written
+dataset that looks complete; the checksum is verified on load.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def checksum(arrays: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 over names, dtypes, shapes and bytes of the arrays, in sorted name order."""
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        value = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}|{value.dtype.str}|{value.shape}|".encode())
+        digest.update(value.tobytes())
+    return digest.hexdigest()
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Path:
+    """Writes PATH.npz and PATH.json (meta plus checksum); returns the .npz path."""
+    path = Path(path).with_suffix("")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    meta = dict(meta, checksum=checksum(arrays))
+    npz, side = path.with_suffix(".npz"), path.with_suffix(".json")
+    _atomic_write(npz, lambda f: np.savez(f, **arrays))
+    _atomic_write(side, lambda f: f.write(json.dumps(meta, indent=2).encode()))
+    return npz
+
+
+def load(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Reads a dataset written by `save`; raises ValueError if it does not match its checksum."""
+    path = Path(path).with_suffix("")
+    with np.load(path.with_suffix(".npz")) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(path.with_suffix(".json").read_text())
+    if checksum(arrays) != meta.get("checksum"):
+        raise ValueError(f"{path}.npz does not match the checksum in {path}.json")
+    return arrays, meta
+
+
+def exists(path: str | Path) -> bool:
+    path = Path(path).with_suffix("")
+    return path.with_suffix(".npz").exists() and path.with_suffix(".json").exists()

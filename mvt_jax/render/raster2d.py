@@ -1,0 +1,105 @@
+"""Anti-aliased 2-D rasterisation of signed-distance shapes in pure JAX.
+
+A shape is a signed distance field (metres, negative inside) evaluated at every pixel centre; its
+coverage of a pixel is approximated by clip(0.5 - sd / pixel_size, 0, 1), which gives a one-pixel
+linear ramp across edges (cheap analytic anti-aliasing, no supersampling). Layers are composited
+back to front with the "over" operator. Every function works on arrays of any leading shape, has
+no Python control flow on traced values, and vmaps over worlds.
+
+Image convention: row 0 is the top of the image (+y), column 0 the left (-x); the view is a square
+of side 2 * half_extent metres centred on the world origin.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def pixel_size(size: int, half_extent: float) -> float:
+    """Side of one pixel in metres."""
+    return 2.0 * half_extent / size
+
+
+def pixel_centers(size: int, half_extent: float) -> jax.Array:
+    """World xy (m) of every pixel centre -> [size, size, 2]."""
+    ticks = (jnp.arange(size, dtype=jnp.float32) + 0.5) * pixel_size(size, half_extent)
+    x = ticks - half_extent
+    y = half_extent - ticks
+    gx, gy = jnp.meshgrid(x, y, indexing="xy")
+    return jnp.stack([gx, gy], axis=-1)
+
+
+def world_to_pixel(xy: jax.Array, size: int, half_extent: float) -> jax.Array:
+    """Continuous (column, row) pixel coordinates of world points xy [..., 2]."""
+    scale = 1.0 / pixel_size(size, half_extent)
+    col = (xy[..., 0] + half_extent) * scale - 0.5
+    row = (half_extent - xy[..., 1]) * scale - 0.5
+    return jnp.stack([col, row], axis=-1)
+
+
+def unit(angle: jax.Array) -> jax.Array:
+    """Unit vector [..., 2] of a yaw angle (rad)."""
+    return jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)
+
+
+def sd_disc(p: jax.Array, center: jax.Array, radius: jax.Array | float) -> jax.Array:
+    """Signed distance from points p [..., 2] to a disc."""
+    return jnp.linalg.norm(p - center, axis=-1) - radius
+
+
+def sd_box(p: jax.Array, center: jax.Array, half_size: jax.Array, angle: jax.Array) -> jax.Array:
+    """Signed distance to a rectangle of half sizes [2] rotated by yaw `angle` (exact)."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    rel = p - center
+    local = jnp.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+    q = jnp.abs(local) - half_size
+    outside = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1)
+    inside = jnp.minimum(jnp.max(q, axis=-1), 0.0)
+    return outside + inside
+
+
+def sd_convex_polygon(p: jax.Array, vertices: jax.Array) -> jax.Array:
+    """Signed distance (exact inside and along edges) to a convex polygon [V, 2], any winding.
+
+    The maximum over edges of the distance to each edge's line; beyond a vertex it underestimates
+    the true distance, which only rounds the corner within the anti-aliasing ramp.
+    """
+    nxt = jnp.roll(vertices, -1, axis=0)
+    edge = nxt - vertices
+    # Outward normals for counter-clockwise winding; flip them if the polygon is clockwise.
+    area2 = jnp.sum(vertices[:, 0] * nxt[:, 1] - nxt[:, 0] * vertices[:, 1])
+    normal = jnp.stack([edge[:, 1], -edge[:, 0]], axis=-1) * jnp.sign(area2)
+    normal = normal / jnp.linalg.norm(normal, axis=-1, keepdims=True)
+    dist = jnp.sum((p[..., None, :] - vertices) * normal, axis=-1)
+    return jnp.max(dist, axis=-1)
+
+
+def sd_arc(
+    p: jax.Array,
+    center: jax.Array,
+    radius: float,
+    half_width: float,
+    direction: jax.Array,
+    half_angle: float,
+) -> jax.Array:
+    """Signed distance to a ring segment: radius, thickness 2*half_width, +-half_angle about yaw
+    `direction`. Past the ends the distance is measured along the ring (arc length)."""
+    rel = p - center
+    dist = jnp.linalg.norm(rel, axis=-1)
+    ring = jnp.abs(dist - radius) - half_width
+    phi = jnp.arctan2(rel[..., 1], rel[..., 0]) - direction
+    phi = jnp.arctan2(jnp.sin(phi), jnp.cos(phi))
+    beyond_end = radius * (jnp.abs(phi) - half_angle)
+    return jnp.maximum(ring, beyond_end)
+
+
+def coverage(sd: jax.Array, pixel: float) -> jax.Array:
+    """Fraction of each pixel a shape covers, from its signed distance (one-pixel ramp)."""
+    return jnp.clip(0.5 - sd / pixel, 0.0, 1.0)
+
+
+def over(canvas: jax.Array, color: jax.Array, alpha: jax.Array) -> jax.Array:
+    """Composites a flat colour [3] with per-pixel alpha [...] over canvas [..., 3]."""
+    alpha = alpha[..., None]
+    return canvas * (1.0 - alpha) + jnp.asarray(color, canvas.dtype) * alpha

@@ -1,0 +1,61 @@
+"""Shared fixtures. MJX compiles slowly on CPU, so every test that needs the environment shares
+one small env and its compiled functions (session scope), and compiled programs go to a
+persistent cache that later runs on the same machine reuse."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import chex  # noqa: E402
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update(
+    "jax_compilation_cache_dir",
+    os.environ.get("MVT_JAX_CACHE", str(Path(__file__).resolve().parents[1] / ".jax_cache")),
+)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+from envs.conversation import ConversationConfig  # noqa: E402
+from envs.group_orientation import GroupConfig, GroupOrientation  # noqa: E402
+
+
+def pytest_collection_modifyitems(config, items):
+    if jax.default_backend() == "cpu":
+        skip = pytest.mark.skip(reason="needs an accelerator")
+        for item in items:
+            if "gpu" in item.keywords:
+                item.add_marker(skip)
+
+
+# The cpu-smoke preset's environment: 32x32 images, a 16x16 saliency grid.
+SMALL_GROUP = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
+NUM_WORLDS = 4
+
+
+@pytest.fixture(scope="session")
+def group_env() -> GroupOrientation:
+    return GroupOrientation(SMALL_GROUP)
+
+
+@pytest.fixture(scope="session")
+def group_batched(group_env):
+    """(jitted vmapped reset, jitted vmapped step). The step fails if it is ever traced twice."""
+
+    @chex.assert_max_traces(n=1)
+    def step(state, action):
+        return jax.vmap(group_env.step)(state, action)
+
+    return jax.jit(jax.vmap(group_env.reset)), jax.jit(step)
+
+
+@pytest.fixture(scope="session")
+def group_states(group_batched):
+    """A batch of NUM_WORLDS reset states and the same after one zero-command step."""
+    reset, step = group_batched
+    state0 = reset(jax.random.split(jax.random.PRNGKey(0), NUM_WORLDS))
+    state1 = step(state0, jax.numpy.zeros((NUM_WORLDS, 1)))
+    return state0, state1
