@@ -17,10 +17,11 @@ def main(argv: list[str] | None = None) -> int:
     args = cli.parse(argv, description=__doc__, presets=list(pipeline.PRESETS))
     try:
         cfg = pipeline.make_config(args.preset, args.overrides)
+        folder = pipeline.open_run(cfg)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    pipeline.train(cfg)
+    pipeline.train(cfg, folder)
     return 0
 
 

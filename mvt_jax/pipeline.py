@@ -60,7 +60,7 @@ PRESETS = {
     "quick": lambda: _preset("quick"),
     "paper": lambda: _preset("paper"),
     "gpu": lambda: _preset(
-        "gpu", data=group_data.GroupDataConfig(num_runs=4096, zero_action_target=-1)
+        "gpu", data=group_data.GroupDataConfig(num_runs=1000, zero_action_target=-1)
     ),
 }
 
@@ -82,18 +82,23 @@ def run_folder(cfg: TrainConfig) -> Path:
     return Path("runs") / f"{cfg.task}-{stamp}-{secrets.token_hex(2)}"
 
 
-def _write_config(folder: Path, cfg: TrainConfig) -> None:
+def open_run(cfg: TrainConfig) -> Path:
+    """Creates (or reopens, to resume) the run folder and writes config.json.
+
+    Reopening a folder made with other settings is an error: its finished stages would not
+    belong to this config.
+    """
+    folder = run_folder(cfg)
     path = folder / "config.json"
     saved = config_lib.to_dict(cfg)
-    if path.exists():
-        previous = json.loads(path.read_text())
-        if previous != saved:
-            raise ValueError(
-                f"{path} holds a different config; resume with the same settings or use a new "
-                "--config.run_dir"
-            )
+    if path.exists() and json.loads(path.read_text()) != saved:
+        raise ValueError(
+            f"{path} holds a different config; resume with the same settings or choose another "
+            "--config.run_dir"
+        )
     folder.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(saved, indent=2))
+    return folder
 
 
 def log_metrics(folder: Path, record: dict) -> None:
@@ -154,11 +159,10 @@ def summarise_dataset(arrays: dict[str, np.ndarray], meta: dict) -> str:
     return "\n".join(lines)
 
 
-def train(cfg: TrainConfig) -> Path:
-    """Runs every available stage into the run folder; returns the folder."""
+def train(cfg: TrainConfig, folder: Path | None = None) -> Path:
+    """Runs every available stage into the run folder (see open_run); returns the folder."""
     cfg.validate()
-    folder = run_folder(cfg)
-    _write_config(folder, cfg)
+    folder = folder or open_run(cfg)
     print(f"run folder: {folder}")
     arrays, meta = stage_collect(folder, cfg)
     summary = summarise_dataset(arrays, meta)

@@ -1,0 +1,49 @@
+"""train.py and eval.py end to end on the cpu-smoke preset (in process, sharing compiled code)."""
+
+from __future__ import annotations
+
+import json
+
+import eval as eval_cli
+import train as train_cli
+
+
+def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["--preset", "cpu-smoke", f"--config.run_dir={run}", "--config.seed", "3"]
+    assert train_cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "samples collected" in out
+    for name in ("config.json", "metrics.jsonl", "report.md", "figures/dataset.png",
+                 "data/group_dataset.npz", "data/group_dataset.json"):
+        assert (run / name).exists(), name
+    assert json.loads((run / "config.json").read_text())["seed"] == 3
+    # A second run on the same folder reuses the dataset instead of collecting it again.
+    assert train_cli.main(argv) == 0
+    assert "reusing" in capsys.readouterr().out
+    # ... but refuses a folder made with other settings.
+    assert train_cli.main(argv + ["--config.seed=4"]) == 2
+    assert "different config" in capsys.readouterr().err
+
+
+def test_train_rejects_bad_config_before_running(capsys):
+    assert train_cli.main(["--preset", "cpu-smoke", "--config.env.num_people=0"]) == 2
+    assert "num_people" in capsys.readouterr().err
+
+
+def test_eval_prints_table_and_writes_json(tmp_path, capsys):
+    path = tmp_path / "scores.json"
+    argv = ["--preset", "cpu-smoke", "--policy", "random", "--runs", "3", "--steps", "40",
+            "--json", str(path)]
+    assert eval_cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "perfect" in out and "random" in out and "ratio_to_perfect" in out
+    rows = {r["policy"]: r for r in json.loads(path.read_text())["rows"]}
+    assert len(rows["random"]["runs"]) == 3
+    assert rows["perfect"]["ratio_to_perfect"] == 1.0
+    assert rows["random"]["median"] < rows["perfect"]["median"]
+
+
+def test_eval_rejects_unknown_policy(capsys):
+    assert eval_cli.main(["--policy", "ckpt/does-not-exist"]) == 2
+    assert "unknown policy" in capsys.readouterr().err

@@ -1,0 +1,75 @@
+"""Dotted overrides, presets, JSON round trips and validation of configs."""
+
+from __future__ import annotations
+
+import pytest
+
+from envs.group_orientation import GroupConfig
+from mvt_jax import config as config_lib
+from mvt_jax import pipeline
+
+
+def test_overrides_parse_each_field_type():
+    cfg = config_lib.apply_overrides(
+        pipeline.TrainConfig(),
+        [
+            "env.num_people=6",  # int
+            "env.bonus=0.25",  # float
+            "env.conversation.talk_mean=5",  # nested float given as an int
+            "data.heading_reset_probs=0.1,0.2,0.9",  # tuple
+            "run_dir=/tmp/x",  # str
+            "env.num_people=5",  # later wins
+        ],
+    )
+    assert cfg.env.num_people == 5
+    assert cfg.env.bonus == 0.25
+    assert cfg.env.conversation.talk_mean == 5.0
+    assert cfg.data.heading_reset_probs == (0.1, 0.2, 0.9)
+    assert cfg.run_dir == "/tmp/x"
+    assert pipeline.TrainConfig().env.num_people == 4  # the original is untouched (frozen)
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ("env.num_peple=3", "unknown config field 'num_peple'"),
+        ("env.num_people=three", "expected an integer"),
+        ("env=3", "is a group"),
+        ("env.num_people", "key=value"),
+        ("seed.x=1", "no sub-field"),
+    ],
+)
+def test_bad_overrides_raise_clear_errors(override, match):
+    with pytest.raises(ValueError, match=match):
+        config_lib.apply_overrides(pipeline.TrainConfig(), [override])
+
+
+def test_json_round_trip():
+    cfg = pipeline.make_config("cpu-smoke", ["data.heading_reset_probs=0.5"])
+    again = config_lib.from_dict(pipeline.TrainConfig, config_lib.to_dict(cfg))
+    assert again == cfg
+    assert hash(again) == hash(cfg)  # hashable: usable as a static jit argument
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ("env.num_people=0", "num_people"),
+        ("env.ospace_radius=-1", "ospace_radius"),
+        ("env.image_size=0", "image_size"),
+        ("env.conversation.talk_mean=0.5", "talk_mean"),
+        ("data.num_runs=0", "num_runs"),
+        ("task=peg", "task"),
+    ],
+)
+def test_make_config_validates_before_anything_runs(override, match):
+    with pytest.raises(ValueError, match=match):
+        pipeline.make_config("quick", [override])
+
+
+def test_presets_are_valid_and_distinct():
+    configs = {name: pipeline.make_config(name) for name in pipeline.PRESETS}
+    assert configs["cpu-smoke"].env.image_size < GroupConfig().image_size
+    assert configs["quick"].data.num_runs == 100 and configs["quick"].data.steps_per_run == 64
+    with pytest.raises(ValueError, match="unknown preset"):
+        pipeline.make_config("huge")
