@@ -117,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         print(
             f"worlds {worlds:>6}: {row['env_steps_per_s']:>12,.0f} env steps/s "
-            f"(run {row['run_s'] * 1e3:.1f} ms / {args.steps} steps, compile {row['compile_s']:.1f} s)"
+            f"(run {row['run_s'] * 1e3:.1f} ms / {args.steps} steps, "
+            f"compile {row['compile_s']:.1f} s)"
             f" | render alone {row['render_images_per_s']:>12,.0f} images/s",
             flush=True,
         )

@@ -14,8 +14,14 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert train_cli.main(argv) == 0
     out = capsys.readouterr().out
     assert "samples collected" in out
-    for name in ("config.json", "metrics.jsonl", "report.md", "figures/dataset.png",
-                 "data/group_dataset.npz", "data/group_dataset.json"):
+    for name in (
+        "config.json",
+        "metrics.jsonl",
+        "report.md",
+        "figures/dataset.png",
+        "data/group_dataset.npz",
+        "data/group_dataset.json",
+    ):
         assert (run / name).exists(), name
     assert json.loads((run / "config.json").read_text())["seed"] == 3
     # A second run on the same folder reuses the dataset instead of collecting it again.
@@ -33,8 +39,18 @@ def test_train_rejects_bad_config_before_running(capsys):
 
 def test_eval_prints_table_and_writes_json(tmp_path, capsys):
     path = tmp_path / "scores.json"
-    argv = ["--preset", "cpu-smoke", "--policy", "random", "--runs", "3", "--steps", "40",
-            "--json", str(path)]
+    argv = [
+        "--preset",
+        "cpu-smoke",
+        "--policy",
+        "random",
+        "--runs",
+        "3",
+        "--steps",
+        "40",
+        "--json",
+        str(path),
+    ]
     assert eval_cli.main(argv) == 0
     out = capsys.readouterr().out
     assert "perfect" in out and "random" in out and "ratio_to_perfect" in out

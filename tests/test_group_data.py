@@ -40,7 +40,8 @@ def test_collected_dataset_shapes_and_counts(dataset):
     assert arrays["privileged_state"].shape == (total, 5)
     for index, p in enumerate(DATA.heading_reset_probs):
         assert counts[f"p{p}/collected"] == DATA.num_runs * DATA.steps_per_run
-        assert counts[f"p{p}/zero_kept"] == min(DATA.zero_action_target, counts[f"p{p}/zero_collected"])
+        zeros = counts[f"p{p}/zero_collected"]
+        assert counts[f"p{p}/zero_kept"] == min(DATA.zero_action_target, zeros)
         assert np.sum(arrays["source"] == index) == counts[f"p{p}/kept"]
     # Every label is the expert's command for the image it comes with.
     error = arrays["privileged_state"][:, 0]

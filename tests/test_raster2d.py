@@ -58,7 +58,8 @@ def test_coverage_ramp_and_disc_area():
     size, half, radius = 64, 1.0, 0.37
     p = raster2d.pixel_centers(size, half)
     px = raster2d.pixel_size(size, half)
-    area = float(jnp.sum(raster2d.coverage(raster2d.sd_disc(p, jnp.array([0.1, -0.2]), radius), px)))
+    sd = raster2d.sd_disc(p, jnp.array([0.1, -0.2]), radius)
+    area = float(jnp.sum(raster2d.coverage(sd, px)))
     assert area == pytest.approx(math.pi * (radius / px) ** 2, rel=0.01)
 
 
