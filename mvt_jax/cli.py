@@ -4,6 +4,21 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+from pathlib import Path
+
+import jax
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+    """Persists compiled programs (MJX compiles slowly on CPU) so later runs start faster.
+
+    The folder is $MVT_JAX_CACHE, else ~/.cache/mvt_jax/jax; returns the folder used.
+    """
+    folder = path or os.environ.get("MVT_JAX_CACHE") or str(Path.home() / ".cache/mvt_jax/jax")
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return folder
 
 
 @dataclasses.dataclass
@@ -20,7 +35,9 @@ def parse(
     default_preset: str = "quick",
     add_arguments=None,
 ) -> Args:
-    """Parses --preset and any number of --config.a.b=value (or --config.a.b value) overrides."""
+    """Parses --preset and any number of --config.a.b=value (or --config.a.b value) overrides,
+    and turns on the persistent compilation cache."""
+    enable_compilation_cache()
     parser = argparse.ArgumentParser(
         description=description, formatter_class=argparse.RawDescriptionHelpFormatter
     )

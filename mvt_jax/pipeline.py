@@ -114,7 +114,7 @@ def stage_collect(folder: Path, cfg: TrainConfig) -> tuple[dict[str, np.ndarray]
         print(f"[collect] reusing {path}.npz ({arrays['action'].size} samples)")
         return arrays, meta
     start = time.perf_counter()
-    arrays, counts = group_data.collect(cfg.env, cfg.data, cfg.seed)
+    arrays, counts = group_data.collect(cfg.env, cfg.data, cfg.seed, progress=True)
     seconds = time.perf_counter() - start
     meta = {
         "task": cfg.task,

@@ -13,11 +13,11 @@ import chex  # noqa: E402
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-jax.config.update(
-    "jax_compilation_cache_dir",
-    os.environ.get("MVT_JAX_CACHE", str(Path(__file__).resolve().parents[1] / ".jax_cache")),
-)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+from mvt_jax.cli import enable_compilation_cache  # noqa: E402
+
+# The CLIs under test turn the cache on again from $MVT_JAX_CACHE: point it here for all.
+os.environ.setdefault("MVT_JAX_CACHE", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
+enable_compilation_cache()
 
 from envs.conversation import ConversationConfig  # noqa: E402
 from envs.group_orientation import GroupConfig, GroupOrientation  # noqa: E402

@@ -66,6 +66,17 @@ def test_same_config_and_seed_regenerate_bit_for_bit(dataset):
     assert store.checksum(other) != store.checksum(dataset[0])
 
 
+def test_saved_metadata_regenerates_the_same_dataset(dataset, tmp_path):
+    from mvt_jax import config as config_lib
+
+    arrays, _ = dataset
+    meta = {"seed": 7, "env": config_lib.to_dict(SMALL_GROUP), "data": config_lib.to_dict(DATA)}
+    path = store.save(tmp_path / "ds", arrays, meta)
+    _, saved = store.load(path)
+    again, _ = group_data.regenerate(saved)
+    assert store.checksum(again) == saved["checksum"]
+
+
 def test_store_round_trip_and_corruption_is_detected(dataset, tmp_path):
     arrays, _ = dataset
     path = store.save(tmp_path / "ds", arrays, {"seed": 7})

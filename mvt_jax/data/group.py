@@ -14,8 +14,10 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from envs.group_orientation import GroupConfig, GroupOrientation
+from mvt_jax import config as config_lib
 from mvt_jax.config import require
 
 
@@ -81,7 +83,7 @@ def cut_zero_actions(actions: np.ndarray, target: int, rng: jax.Array) -> np.nda
 
 
 def collect(
-    env_cfg: GroupConfig, data_cfg: GroupDataConfig, seed: int
+    env_cfg: GroupConfig, data_cfg: GroupDataConfig, seed: int, progress: bool = False
 ) -> tuple[dict[str, np.ndarray], dict[str, int]]:
     """Collects every dataset of data_cfg; returns (arrays, counts) on the host.
 
@@ -94,7 +96,10 @@ def collect(
     rollout = _rollout_fn(env_cfg, data_cfg.steps_per_run)
     root = jax.random.PRNGKey(seed)
     parts, counts = [], {}
-    for index, prob in enumerate(data_cfg.heading_reset_probs):
+    probs = data_cfg.heading_reset_probs
+    bar = tqdm(list(enumerate(probs)), desc="collect", unit="dataset", disable=not progress)
+    for index, prob in bar:
+        bar.set_postfix_str(f"p={prob}, {data_cfg.num_runs} runs x {data_cfg.steps_per_run} steps")
         k_runs, k_cut = jax.random.split(jax.random.fold_in(root, index))
         keys = jax.random.split(k_runs, data_cfg.num_runs)
         records = jax.device_get(rollout(keys, jnp.float32(prob)))
@@ -113,3 +118,10 @@ def collect(
         parts.append({k: v[keep] for k, v in flat.items()})
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return arrays, counts
+
+
+def regenerate(meta: dict) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    """Collects again the dataset a saved file's metadata describes (env, data config, seed)."""
+    env_cfg = config_lib.from_dict(GroupConfig, meta["env"])
+    data_cfg = config_lib.from_dict(GroupDataConfig, meta["data"])
+    return collect(env_cfg, data_cfg, int(meta["seed"]))
