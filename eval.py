@@ -2,10 +2,13 @@
 
   python eval.py --task group --policy perfect --runs 5 --steps 1000
   python eval.py --task group --policy random --json random.json
+  python eval.py --task group --policy runs/RUN/checkpoints/vae1 --policy runs/RUN/checkpoints/cnn
 
 Each policy runs `--runs` independent episodes of `--steps` steps; the table shows every run's
 cumulative reward, the median and the ratio to the perfect policy, which is measured in the same
-call. Environment settings take --config.env.KEY=VALUE overrides (same keys as train.py).
+call. A policy that is not `perfect` or `random` is a checkpoint folder written by train.py.
+Environment settings take --config.env.KEY=VALUE overrides (same keys as train.py); evaluate a
+checkpoint with the preset (or image size) it was trained with.
 """
 
 from __future__ import annotations
@@ -15,10 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-
 from envs.group_orientation import GroupOrientation
-from mvt_jax import cli, evaluate, pipeline
+from mvt_jax import cli, evaluate, group_study, pipeline
 
 BUILTIN_POLICIES = {"perfect": evaluate.perfect_policy, "random": evaluate.uniform_random_policy}
 
@@ -26,7 +27,7 @@ BUILTIN_POLICIES = {"perfect": evaluate.perfect_policy, "random": evaluate.unifo
 def _arguments(parser) -> None:
     parser.add_argument("--task", default="group", choices=pipeline.TASKS)
     parser.add_argument(
-        "--policy", action="append", help="perfect, random (repeatable); default: both"
+        "--policy", action="append", help="perfect, random or a checkpoint folder (repeatable)"
     )
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--steps", type=int, default=1000)
@@ -40,32 +41,33 @@ def main(argv: list[str] | None = None) -> int:
     names = opts.policy or ["perfect", "random"]
     try:
         cfg = pipeline.make_config(args.preset, args.overrides)
-        unknown = [n for n in names if n not in BUILTIN_POLICIES]
-        if unknown:
-            raise ValueError(
-                f"unknown policy {unknown[0]!r}: choose from {list(BUILTIN_POLICIES)} "
-                "(checkpoints of trained models are not supported yet)"
-            )
         if opts.runs < 1 or opts.steps < 1:
             raise ValueError(f"--runs and --steps must be >= 1, got {opts.runs} and {opts.steps}")
+        policies = {}
+        for name in ["perfect", *[n for n in names if n != "perfect"]]:
+            if name in BUILTIN_POLICIES:
+                policies[name] = BUILTIN_POLICIES[name](cfg.env)
+            elif Path(name, "model.json").exists():
+                policies[Path(name).name] = group_study.checkpoint_policy(name)[1]
+            else:
+                raise ValueError(
+                    f"unknown policy {name!r}: give perfect, random or a checkpoint folder "
+                    "(one with a model.json)"
+                )
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
 
     env = GroupOrientation(cfg.env)
-    if "perfect" not in names:
-        names = ["perfect", *names]  # the reference is always measured in the same run
-    returns = {}
-    for i, name in enumerate(names):
-        start = time.perf_counter()
-        policy = BUILTIN_POLICIES[name](cfg.env)
-        key = jax.random.fold_in(jax.random.PRNGKey(opts.seed), i)
-        returns[name] = evaluate.cumulative_rewards(env, policy, key, opts.runs, opts.steps)
-        print(
-            f"[eval] {name}: {opts.runs} runs x {opts.steps} steps in "
-            f"{time.perf_counter() - start:.1f} s (compile included)",
-            file=sys.stderr,
-        )
+    start = time.perf_counter()
+    eval_cfg = evaluate.EvalConfig(runs=opts.runs, steps=opts.steps)
+    # The perfect policy is always the reference, measured in the same call on the same worlds.
+    returns = evaluate.score_policies(env, policies, eval_cfg, opts.seed)
+    print(
+        f"[eval] {len(policies)} policies x {opts.runs} runs x {opts.steps} steps in "
+        f"{time.perf_counter() - start:.1f} s (compile included)",
+        file=sys.stderr,
+    )
     rows = evaluate.score_table(returns)
     print(evaluate.format_table(rows, opts.steps))
     if opts.json:

@@ -53,9 +53,11 @@ class GroupConfig:
     # Bonus for a zero command while facing the speaker. Not published; 1.0 makes "hold still
     # when facing" worth as much as perfect alignment.
     bonus: float = 1.0
-    # Commands with |a| below this are applied (and scored) as exactly 0. 0: only an exact 0
-    # earns the bonus, as the report states.
-    command_deadband: float = 0.0
+    # Commands with |a| below this are applied (and scored) as exactly 0: the robot's dead zone.
+    # It equals the expert's 10-degree threshold, so the expert is unaffected while a learned
+    # regressor, which never outputs an exact 0, can still hold still and earn the bonus.
+    # 0 pays the bonus for an exact 0 only.
+    command_deadband: float = math.radians(10.0)
     # Probability per step of re-randomising the robot's heading (data collection: 0.3 / 0.5).
     heading_reset_prob: float = 0.0
     image_size: int = 64

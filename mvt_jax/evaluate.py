@@ -4,6 +4,7 @@ policy measured in the same call as the reference."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Mapping
 
@@ -13,9 +14,20 @@ import numpy as np
 from brax.envs.base import Env
 
 from envs.group_orientation import HEADING_ERROR, GroupConfig, expert_action, random_action
+from mvt_jax.config import require
 
 # A policy maps (observation dict of one world, rng) -> action [action_size].
 Policy = Callable[[Mapping[str, jax.Array], jax.Array], jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    runs: int = 5  # the report's 5 runs, median reported
+    steps: int = 1000
+
+    def validate(self) -> None:
+        require(self.runs >= 1, f"eval.runs must be >= 1, got {self.runs}")
+        require(self.steps >= 1, f"eval.steps must be >= 1, got {self.steps}")
 
 
 def perfect_policy(cfg: GroupConfig) -> Policy:
@@ -54,6 +66,17 @@ def cumulative_rewards(
     return np.asarray(_returns_fn(env, policy, steps)(jax.random.split(rng, runs)))
 
 
+def score_policies(
+    env: Env, policies: Mapping[str, Policy], cfg: EvalConfig, seed: int
+) -> dict[str, np.ndarray]:
+    """Cumulative rewards [runs] of each policy. Every policy meets the same worlds and the same
+    conversations (same reset keys); only its own actions differ."""
+    key = jax.random.PRNGKey(seed)
+    return {
+        name: cumulative_rewards(env, p, key, cfg.runs, cfg.steps) for name, p in policies.items()
+    }
+
+
 def score_table(returns: Mapping[str, np.ndarray], reference: str = "perfect") -> list[dict]:
     """Rows {policy, runs, median, ratio_to_<reference>} from per-run cumulative rewards.
 
@@ -86,4 +109,15 @@ def format_table(rows: list[dict], steps: int, reference: str = "perfect") -> st
         ratio = "-" if r[key] is None else f"{r[key]:.2f}"
         runs = " ".join(f"{v:7.1f}" for v in r["runs"])
         lines.append(f"{r['policy']:<{width}}  {r['median']:8.1f}  {ratio:>16}  {runs}")
+    return "\n".join(lines)
+
+
+def markdown_table(rows: list[dict], reference: str = "perfect") -> str:
+    """score_table rows as a markdown table (report.md)."""
+    key = f"ratio_to_{reference}"
+    lines = ["| policy | median | ratio to perfect | runs |", "|---|---:|---:|---|"]
+    for r in rows:
+        ratio = "-" if r[key] is None else f"{r[key]:.2f}"
+        runs = ", ".join(f"{v:.1f}" for v in r["runs"])
+        lines.append(f"| {r['policy']} | {r['median']:.1f} | {ratio} | {runs} |")
     return "\n".join(lines)

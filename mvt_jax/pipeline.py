@@ -17,11 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from envs.conversation import ConversationConfig
-from envs.group_orientation import GroupConfig
+from envs.group_orientation import GroupConfig, GroupOrientation
 from mvt_jax import config as config_lib
+from mvt_jax import evaluate, group_study, viz
 from mvt_jax.config import require
 from mvt_jax.data import group as group_data
 from mvt_jax.data import store
+from mvt_jax.models.conv_vae import VAEConfig
 
 TASKS = ("group",)
 
@@ -34,6 +36,8 @@ class TrainConfig:
     seed: int = 0
     env: GroupConfig = dataclasses.field(default_factory=GroupConfig)
     data: group_data.GroupDataConfig = dataclasses.field(default_factory=group_data.GroupDataConfig)
+    study: group_study.StudyConfig = dataclasses.field(default_factory=group_study.StudyConfig)
+    eval: evaluate.EvalConfig = dataclasses.field(default_factory=evaluate.EvalConfig)
 
     def validate(self) -> None:
         require(self.task in TASKS, f"task must be one of {TASKS}, got {self.task!r}")
@@ -42,26 +46,35 @@ class TrainConfig:
         )
         self.env.validate()
         self.data.validate()
+        self.study.validate()
+        self.eval.validate()
 
 
 def _preset(name: str, **fields) -> TrainConfig:
     return dataclasses.replace(TrainConfig(preset=name), **fields)
 
 
-# Named presets. `quick` (the default) and `paper` collect the report's 100 runs x 64 steps per
-# heading-randomisation probability; `cpu-smoke` exercises everything in seconds; `gpu` is sized
-# for one accelerator.
+# Named presets. The VAE trains slowly on a CPU (~75 samples/s at 32x32 on 2 cores, ~25 at
+# 64x64), so the CPU presets train few epochs on small images; `paper` and `gpu` are the report's
+# full study (150 epochs, 64x64) for an accelerator.
+_SMALL_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
 PRESETS = {
     "cpu-smoke": lambda: _preset(
         "cpu-smoke",
-        env=GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16)),
+        env=_SMALL_ENV,
         data=group_data.GroupDataConfig(num_runs=8, steps_per_run=16, zero_action_target=20),
+        study=group_study.StudyConfig(epochs=1, image_epochs=1, batch_size=16),
+        eval=evaluate.EvalConfig(runs=3, steps=50),
     ),
-    "quick": lambda: _preset("quick"),
-    "paper": lambda: _preset("paper"),
-    "gpu": lambda: _preset(
-        "gpu", data=group_data.GroupDataConfig(num_runs=1000, zero_action_target=-1)
+    "quick": lambda: _preset(
+        "quick",
+        env=_SMALL_ENV,
+        study=group_study.StudyConfig(models=("vae1", "cnn"), epochs=3, image_epochs=3),
     ),
+    "paper": lambda: _preset(
+        "paper", study=group_study.StudyConfig(vae=VAEConfig(image_activation="relu"))
+    ),
+    "gpu": lambda: _preset("gpu"),
 }
 
 
@@ -159,22 +172,72 @@ def summarise_dataset(arrays: dict[str, np.ndarray], meta: dict) -> str:
     return "\n".join(lines)
 
 
+def stage_pretrain(folder: Path, cfg: TrainConfig, arrays: dict) -> dict[str, Path]:
+    """Trains (or reuses) every model of cfg.study.models; figures per model."""
+    checkpoints = group_study.train_models(
+        arrays, cfg.study, folder / "checkpoints", cfg.seed, log=lambda r: log_metrics(folder, r)
+    )
+    for name, path in checkpoints.items():
+        history = json.loads((path / "history.json").read_text())
+        viz.loss_curves(history, folder / "figures" / f"{name}_losses.png", title=name)
+        if name.startswith("vae"):
+            viz.vae_figures(path, arrays, folder / "figures")
+    return checkpoints
+
+
+def stage_evaluate(folder: Path, cfg: TrainConfig, checkpoints: dict[str, Path]) -> list[dict]:
+    """Closed-loop scores of perfect, random and every trained model (same seed, same runs)."""
+    path = folder / "eval.json"
+    if path.exists():
+        rows = json.loads(path.read_text())["rows"]
+        if [r["policy"] for r in rows] == ["perfect", "random", *checkpoints]:
+            print(f"[eval] reusing {path}")
+            return rows
+    env = GroupOrientation(cfg.env)
+    policies = {
+        "perfect": evaluate.perfect_policy(cfg.env),
+        "random": evaluate.uniform_random_policy(cfg.env),
+    }
+    for name, checkpoint in checkpoints.items():
+        policies[name] = group_study.checkpoint_policy(checkpoint)[1]
+    returns = evaluate.score_policies(env, policies, cfg.eval, cfg.seed)
+    rows = evaluate.score_table(returns)
+    for row in rows:
+        meta_path = checkpoints.get(row["policy"], Path("-")) / "model.json"
+        if meta_path.exists():
+            meta = json.loads(meta_path.read_text())
+            row["train_seconds"] = meta["train_seconds"]
+            row["best_val_action_mse"] = meta["best_val_action_mse"]
+    path.write_text(
+        json.dumps({"runs": cfg.eval.runs, "steps": cfg.eval.steps, "rows": rows}, indent=2)
+    )
+    log_metrics(
+        folder, {"stage": "eval", **{f"eval/{r['policy']}/median": r["median"] for r in rows}}
+    )
+    return rows
+
+
 def train(cfg: TrainConfig, folder: Path | None = None) -> Path:
-    """Runs every available stage into the run folder (see open_run); returns the folder."""
+    """Runs every stage into the run folder (see open_run); returns the folder."""
     cfg.validate()
     folder = folder or open_run(cfg)
     print(f"run folder: {folder}")
     arrays, meta = stage_collect(folder, cfg)
     summary = summarise_dataset(arrays, meta)
     print(summary)
-    from mvt_jax import viz
-
     figure = viz.dataset_figure(arrays, meta["data"]["heading_reset_probs"], folder / "figures")
+    checkpoints = stage_pretrain(folder, cfg, arrays)
+    rows = stage_evaluate(folder, cfg, checkpoints)
+    table = evaluate.format_table(rows, cfg.eval.steps)
+    print(table)
     report = folder / "report.md"
     report.write_text(
         f"# {folder.name}\n\npreset `{cfg.preset}`, seed {cfg.seed}\n\n## Dataset\n\n"
         + "\n".join(f"- {line}" for line in summary.splitlines())
-        + f"\n\n![dataset]({figure.relative_to(folder)})\n"
+        + f"\n\n![dataset]({figure.relative_to(folder)})\n\n"
+        + f"## Closed-loop scores ({cfg.eval.runs} runs x {cfg.eval.steps} steps)\n\n"
+        + evaluate.markdown_table(rows)
+        + "\n"
     )
-    print(f"wrote {report} and {figure}")
+    print(f"wrote {report}")
     return folder

@@ -42,3 +42,82 @@ def dataset_figure(
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return path
+
+
+def loss_curves(history: list[dict], path: Path, title: str = "") -> Path:
+    """Train and validation curves of every loss term, one panel per term, phases in sequence."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    terms = sorted({k.split("/", 1)[1] for r in history for k in r if k.startswith("val/loss/")})
+    fig, axes = plt.subplots(1, len(terms), figsize=(3.2 * len(terms), 3), squeeze=False)
+    x = np.arange(1, len(history) + 1)
+    for ax, term in zip(axes[0], terms, strict=True):
+        for split, style in (("train", "-"), ("val", "--")):
+            ax.plot(x, [r.get(f"{split}/{term}", np.nan) for r in history], style, label=split)
+        for i in range(1, len(history)):
+            if history[i]["phase"] != history[i - 1]["phase"]:
+                ax.axvline(i + 0.5, color="grey", lw=0.8)
+        ax.set_title(term, fontsize=9)
+        ax.set_xlabel("epoch")
+        ax.set_yscale("log")
+    axes[0][0].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def vae_figures(checkpoint: Path, arrays: dict[str, np.ndarray], folder: Path, count: int = 8):
+    """Originals above reconstructions, and the latent traversal grid (each dimension from -1
+    to 1 in steps of 0.2, others 0, decoded image with its predicted action under it)."""
+    import jax.numpy as jnp
+
+    from mvt_jax import group_study
+    from mvt_jax.models.conv_vae import VAE
+
+    name, model, params, _ = group_study.load_checkpoint(checkpoint)
+    folder.mkdir(parents=True, exist_ok=True)
+    picks = np.random.default_rng(1).choice(len(arrays["image"]), count, replace=False)
+    originals = arrays["image"][picks].astype(np.float32) / 255.0
+    z = model.apply(params, jnp.asarray(originals), method=VAE.encode)
+    recon, _ = model.apply(params, z, method=VAE.decode)
+    fig, axes = plt.subplots(2, count, figsize=(1.6 * count, 3.4))
+    for i in range(count):
+        axes[0, i].imshow(originals[i])
+        axes[1, i].imshow(np.clip(np.asarray(recon[i]), 0, 1))
+        axes[0, i].set_title(f"a = {arrays['action'][picks[i]]:+.2f}", fontsize=8)
+        for row in (0, 1):
+            axes[row, i].axis("off")
+    fig.suptitle(f"{name}: originals (top) and reconstructions from the mean latent (bottom)")
+    fig.tight_layout()
+    recon_path = folder / f"{name}_reconstructions.png"
+    fig.savefig(recon_path, dpi=80)
+    plt.close(fig)
+
+    values = np.round(np.arange(-1.0, 1.0001, 0.2), 1)
+    dims = z.shape[-1]
+    grid = np.zeros((dims, len(values), dims), np.float32)
+    for d in range(dims):
+        grid[d, :, d] = values
+    images, actions = model.apply(params, jnp.asarray(grid.reshape(-1, dims)), method=VAE.decode)
+    images = np.clip(np.asarray(images), 0, 1).reshape(dims, len(values), *images.shape[1:])
+    actions = np.asarray(actions).reshape(dims, len(values))
+    fig, axes = plt.subplots(dims, len(values), figsize=(1.2 * len(values), 1.35 * dims))
+    axes = np.atleast_2d(axes)
+    for d in range(dims):
+        for j, v in enumerate(values):
+            ax = axes[d, j]
+            ax.imshow(images[d, j])
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_xlabel(f"{actions[d, j]:+.2f}", fontsize=7, labelpad=1)
+            if d == 0:
+                ax.set_title(f"{v:+.1f}", fontsize=8)
+            if j == 0:
+                ax.set_ylabel(f"z{d}", fontsize=8)
+    fig.suptitle(f"{name}: latent traversal (decoded image, predicted action below)")
+    fig.tight_layout()
+    traversal_path = folder / f"{name}_traversal.png"
+    fig.savefig(traversal_path, dpi=80)
+    plt.close(fig)
+    return recon_path, traversal_path

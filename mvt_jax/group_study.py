@@ -1,0 +1,226 @@
+"""Ma's study on the group task: a VAE trained by three procedures and a CNN baseline, each
+learning the expert's command from the top-down image, saved as checkpoints that eval.py can roll
+out in closed loop.
+
+Models (names used in configs, checkpoints and tables):
+  vae1  all branches jointly from scratch (KL + image + action)
+  vae2  image branch first (KL + image), then the action head alone on a frozen encoder
+  vae3  image branch first, then encoder and action head together on the action loss
+  cnn   the CNN of Table 1 on the action loss
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from mvt_jax import config as config_lib
+from mvt_jax import losses, pretrain
+from mvt_jax.config import require
+from mvt_jax.models.cnn import CNNPolicy, ConvConfig
+from mvt_jax.models.conv_vae import VAE, VAEConfig
+
+MODELS = ("vae1", "vae2", "vae3", "cnn")
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """Training of the group-task models. Defaults are the report's (Adam 1e-4, batch 32,
+    150 epochs, loss weights KL/image/action = 8/1/1, L2 5e-4 on the convolutions)."""
+
+    models: tuple[str, ...] = MODELS
+    epochs: int = 150  # the action phase (or the only phase)
+    image_epochs: int = 150  # the image phase of vae2 / vae3
+    batch_size: int = 32
+    learning_rate: float = 1e-4
+    kl_weight: float = 8.0
+    image_weight: float = 1.0
+    action_weight: float = 1.0
+    l2: float = 5e-4
+    val_fraction: float = 0.1  # of the runs (whole episodes) held out for validation
+    vae: VAEConfig = dataclasses.field(default_factory=VAEConfig)
+    cnn: ConvConfig = dataclasses.field(default_factory=ConvConfig)
+
+    def validate(self) -> None:
+        unknown = [m for m in self.models if m not in MODELS]
+        require(not unknown, f"study.models: unknown {unknown}; choose from {list(MODELS)}")
+        require(self.epochs >= 1 and self.image_epochs >= 1, "study epochs must be >= 1")
+        require(self.batch_size >= 1, "study.batch_size must be >= 1")
+        require(self.learning_rate > 0, "study.learning_rate must be > 0")
+        require(0.0 < self.val_fraction < 1.0, "study.val_fraction must be in (0, 1)")
+        for name in ("kl_weight", "image_weight", "action_weight", "l2"):
+            require(getattr(self, name) >= 0, f"study.{name} must be >= 0")
+        self.vae.validate()
+        self.cnn.validate()
+
+
+def build_model(name: str, cfg: StudyConfig, image_shape: tuple[int, int]):
+    if name == "cnn":
+        return CNNPolicy(cfg.cnn)
+    return VAE(cfg.vae, image_shape)
+
+
+def init_params(model, image_shape: tuple[int, int], seed: int):
+    images = jnp.zeros((1, *image_shape, 3))
+    rngs = {"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(seed + 1)}
+    if isinstance(model, CNNPolicy):
+        return model.init(rngs, images)
+    return model.init(rngs, images, jax.random.PRNGKey(seed + 2))
+
+
+def terms_fn(model):
+    """per_sample_terms(params, images, actions, rng, train) -> {term: [B]} for the model."""
+
+    def cnn_terms(params, images, actions, rng, train):
+        predicted = model.apply(params, images, train, rngs={"dropout": rng})
+        return {"action": jnp.square(predicted - actions)}
+
+    def vae_terms(params, images, actions, rng, train):
+        k_z, k_drop = jax.random.split(rng)
+        if train:
+            out = model.apply(params, images, k_z, True, rngs={"dropout": k_drop})
+        else:  # validation reads the mean latent, as the policy does
+            out = model.apply(params, images, k_z, False)
+            image, action = model.apply(params, out["mean"], method=VAE.decode)
+            out = dict(out, image=image, action=action)
+        kl = -0.5 * jnp.sum(1.0 + out["log_var"] - out["mean"] ** 2 - jnp.exp(out["log_var"]), -1)
+        return {
+            "kl": kl,
+            "image": jnp.mean(jnp.square(out["image"] - images), axis=(1, 2, 3)),
+            "action": jnp.square(out["action"] - actions),
+        }
+
+    return cnn_terms if isinstance(model, CNNPolicy) else vae_terms
+
+
+def phases(name: str, cfg: StudyConfig) -> list[pretrain.Phase]:
+    """The report's procedures as training phases."""
+    action_only = {"action": cfg.action_weight}
+    image_branch = {"kl": cfg.kl_weight, "image": cfg.image_weight}
+    if name == "cnn":
+        return [pretrain.Phase("action", action_only, None, cfg.epochs, "action")]
+    if name == "vae1":
+        joint = dict(image_branch, **action_only)
+        return [pretrain.Phase("joint", joint, None, cfg.epochs, "action")]
+    first = pretrain.Phase(
+        "image", image_branch, ("encoder", "image_decoder"), cfg.image_epochs, None
+    )
+    learners = ("action_decoder",) if name == "vae2" else ("encoder", "action_decoder")
+    return [first, pretrain.Phase("action", action_only, learners, cfg.epochs, "action")]
+
+
+def split_by_run(source: np.ndarray, run: np.ndarray, val_fraction: float, seed: int):
+    """(train indices, val indices): whole runs held out, so no episode is in both."""
+    episodes = source.astype(np.int64) * (int(run.max()) + 1) + run
+    unique = np.unique(episodes)
+    rng = np.random.default_rng(seed)
+    held = rng.permutation(unique)[: max(1, int(round(val_fraction * len(unique))))]
+    is_val = np.isin(episodes, held)
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def save_checkpoint(folder: Path, name: str, cfg: StudyConfig, image_shape, params, extra: dict):
+    """Writes folder/params (orbax) and folder/model.json (what load_checkpoint rebuilds)."""
+    folder = Path(folder).resolve()
+    folder.mkdir(parents=True, exist_ok=True)
+    checkpointer = ocp.StandardCheckpointer()
+    checkpointer.save(folder / "params", params, force=True)
+    checkpointer.wait_until_finished()
+    meta = {"model": name, "image_shape": list(image_shape), "study": config_lib.to_dict(cfg)}
+    (folder / "model.json").write_text(json.dumps(dict(meta, **extra), indent=2))
+
+
+def load_checkpoint(folder: str | Path):
+    """(model name, flax module, params, metadata) of a checkpoint folder."""
+    folder = Path(folder).resolve()
+    if not (folder / "model.json").exists():
+        raise ValueError(f"{folder} is not a model checkpoint (no model.json)")
+    meta = json.loads((folder / "model.json").read_text())
+    cfg = config_lib.from_dict(StudyConfig, meta["study"])
+    image_shape = tuple(meta["image_shape"])
+    model = build_model(meta["model"], cfg, image_shape)
+    target = init_params(model, image_shape, 0)
+    params = ocp.StandardCheckpointer().restore(folder / "params", target)
+    return meta["model"], model, params, meta
+
+
+def predict_actions(model, params, images: jax.Array) -> jax.Array:
+    """Deterministic actions [B] for float images [B, H, W, 3] (VAE: from the mean latent)."""
+    if isinstance(model, CNNPolicy):
+        return model.apply(params, images, False)
+    return model.apply(params, images, method=VAE.act)
+
+
+def checkpoint_policy(folder: str | Path):
+    """(name, policy) for evaluate.cumulative_rewards, from a checkpoint folder."""
+    from mvt_jax.data.group import to_uint8
+
+    name, model, params, _ = load_checkpoint(folder)
+
+    def policy(obs, rng):
+        # Quantise as the datasets are, so the model sees the pixels it was trained on.
+        image = pretrain.to_float_images(to_uint8(obs["pixels/rgb"]))[None]
+        return predict_actions(model, params, image)
+
+    return name, policy
+
+
+def train_models(arrays: dict, cfg: StudyConfig, folder: Path, seed: int, log=lambda r: None):
+    """Trains every model of cfg.models on a group dataset; returns {name: checkpoint folder}.
+
+    A model whose checkpoint already exists is not trained again (resuming a run).
+    """
+    cfg.validate()
+    image_shape = tuple(arrays["image"].shape[1:3])
+    train_index, val_index = split_by_run(arrays["source"], arrays["run"], cfg.val_fraction, seed)
+    data = {"images": jnp.asarray(arrays["image"]), "targets": jnp.asarray(arrays["action"])}
+    done = {}
+    for number, name in enumerate(cfg.models):
+        out = Path(folder) / name
+        if (out / "model.json").exists():
+            print(f"[pretrain] reusing {out}")
+            done[name] = out
+            continue
+        model = build_model(name, cfg, image_shape)
+        start = time.perf_counter()
+        params, history = pretrain.fit(
+            init_params(model, image_shape, seed + 10 * number),
+            terms_fn(model),
+            phases(name, cfg),
+            data,
+            train_index,
+            val_index,
+            learning_rate=cfg.learning_rate,
+            batch_size=cfg.batch_size,
+            l2=cfg.l2,
+            regulariser=losses.l2_penalty,
+            seed=seed + number,
+            log=lambda record, name=name: log(dict(record, stage="pretrain", model=name)),
+            desc=name,
+        )
+        seconds = time.perf_counter() - start
+        best = min(r["val/loss/action"] for r in history if r["phase"] in ("joint", "action"))
+        save_checkpoint(
+            out,
+            name,
+            cfg,
+            image_shape,
+            params,
+            {
+                "train_seconds": seconds,
+                "best_val_action_mse": best,
+                "train_samples": int(len(train_index)),
+                "val_samples": int(len(val_index)),
+            },
+        )
+        (out / "history.json").write_text(json.dumps(history))
+        print(f"[pretrain] {name}: best validation action MSE {best:.4f} in {seconds:.0f} s")
+        done[name] = out
+    return done

@@ -1,0 +1,1 @@
+"""Flax linen models: pure init/apply, parameters as pytrees."""

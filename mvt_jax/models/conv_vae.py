@@ -1,0 +1,115 @@
+"""The VAE of Ma's report: an image encoder (Table 2), an image decoder (Table 3) and an action
+decoder (Table 4) on a shared latent z.
+
+Table 3's first Dense layer is written "128x128x64" in the report, which cannot be right for its
+three stride-2 transposed convolutions after a 2x upsampling (a 16x enlargement); here the Dense
+layer produces a ceil(H/16) x ceil(W/16) x 64 map so that the decoder ends at the input size
+(cropped when H or W is not a multiple of 16).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mvt_jax.config import require
+from mvt_jax.models.cnn import ConvConfig, ConvTrunk
+
+
+@dataclasses.dataclass(frozen=True)
+class VAEConfig:
+    conv: ConvConfig = dataclasses.field(default_factory=ConvConfig)
+    encoder_hidden: tuple[int, ...] = (64, 32)  # Table 2's dense layers
+    latent_dim: int = 10
+    decoder_channels: int = 64  # channels of the Dense layer's map
+    deconv_features: tuple[int, ...] = (64, 32)  # then a last transposed conv to 3 channels
+    # The report's last layer is a ReLU; a sigmoid keeps reconstructions inside [0, 1].
+    image_activation: Literal["relu", "sigmoid"] = "sigmoid"
+
+    def validate(self) -> None:
+        self.conv.validate()
+        require(self.latent_dim >= 1, f"model.latent_dim must be >= 1, got {self.latent_dim}")
+        require(self.decoder_channels >= 1, "model.decoder_channels must be >= 1")
+        require(
+            self.image_activation in ("relu", "sigmoid"), "model.image_activation: relu|sigmoid"
+        )
+
+
+class Encoder(nn.Module):
+    """[B, H, W, 3] -> (mean [B, Z], log-variance [B, Z]) of q(z | x)."""
+
+    config: VAEConfig
+
+    @nn.compact
+    def __call__(self, images: jax.Array, train: bool) -> tuple[jax.Array, jax.Array]:
+        x = ConvTrunk(self.config.conv, name="trunk")(images, train)
+        for i, width in enumerate(self.config.encoder_hidden):
+            x = nn.relu(nn.Dense(width, name=f"hidden{i}")(x))
+        z = self.config.latent_dim
+        return nn.Dense(z, name="mean")(x), nn.Dense(z, name="log_var")(x)
+
+
+class ImageDecoder(nn.Module):
+    """z [B, Z] -> image [B, H, W, 3]."""
+
+    config: VAEConfig
+    image_shape: tuple[int, int]
+
+    @nn.compact
+    def __call__(self, z: jax.Array, train: bool) -> jax.Array:
+        cfg = self.config
+        scale = 2 ** (1 + len(cfg.deconv_features) + 1)  # upsampling, deconvs, last deconv
+        h0, w0 = (math.ceil(s / scale) for s in self.image_shape)
+        x = nn.relu(nn.Dense(h0 * w0 * cfg.decoder_channels, name="dense")(z))
+        x = x.reshape(z.shape[0], h0, w0, cfg.decoder_channels)
+        x = nn.Dropout(cfg.conv.dropout, deterministic=not train)(x)
+        x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)  # UpSampling2D, nearest
+        for i, features in enumerate(cfg.deconv_features):
+            deconv = nn.ConvTranspose(
+                features, (3, 3), strides=(2, 2), padding="SAME", name=f"deconv{i}"
+            )
+            x = nn.relu(deconv(x))
+        last = nn.ConvTranspose(3, (3, 3), strides=(2, 2), padding="SAME", name="deconv_out")
+        x = last(x)[:, : self.image_shape[0], : self.image_shape[1]]
+        return nn.sigmoid(x) if cfg.image_activation == "sigmoid" else nn.relu(x)
+
+
+class VAE(nn.Module):
+    """Encoder, image decoder and action decoder (Table 4: Dense 1 on z)."""
+
+    config: VAEConfig
+    image_shape: tuple[int, int]
+
+    def setup(self):
+        self.encoder = Encoder(self.config)
+        self.image_decoder = ImageDecoder(self.config, self.image_shape)
+        self.action_decoder = nn.Dense(1)
+
+    def __call__(self, images: jax.Array, rng: jax.Array, train: bool = False) -> dict:
+        """Samples z by reparameterisation; returns mean, log_var, z, image, action [B]."""
+        mean, log_var = self.encoder(images, train)
+        z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(rng, mean.shape)
+        return {
+            "mean": mean,
+            "log_var": log_var,
+            "z": z,
+            "image": self.image_decoder(z, train),
+            "action": self.action_decoder(z)[:, 0],
+        }
+
+    def encode(self, images: jax.Array) -> jax.Array:
+        """Mean of q(z | x) [B, Z] (what a policy reads: deterministic)."""
+        return self.encoder(images, False)[0]
+
+    def decode(self, z: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(image [B, H, W, 3], action [B]) decoded from z [B, Z]."""
+        return self.image_decoder(z, False), self.action_decoder(z)[:, 0]
+
+    def act(self, images: jax.Array) -> jax.Array:
+        """Action [B] from the mean latent."""
+        return self.action_decoder(self.encode(images))[:, 0]

@@ -1,0 +1,213 @@
+"""Supervised training over device arrays: a jitted epoch (lax.scan over shuffled mini-batches),
+batched validation, the best parameters kept, metrics per epoch.
+
+A model plugs in through one pure function
+    per_sample_terms(params, images, targets, rng, train) -> {term: [B]}
+and a weight per term; the loss is the weighted sum of the terms' batch means plus
+l2 * regulariser(params). Parameters can be frozen by top-level module name
+(optax.multi_transform with zero updates, so frozen parameters stay bit-identical).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from tqdm import tqdm
+
+TermsFn = Callable[[Any, jax.Array, jax.Array, jax.Array, bool], dict[str, jax.Array]]
+
+
+@struct.dataclass
+class TrainState:
+    params: Any
+    opt_state: Any
+    step: jax.Array
+    rng: jax.Array
+
+
+class Phase(NamedTuple):
+    """One training phase: which terms count, which modules learn, for how long."""
+
+    name: str
+    weights: Mapping[str, float]  # loss term -> weight; terms left out weigh 0
+    trainable: tuple[str, ...] | None  # top-level parameter modules that learn; None: all
+    epochs: int
+    select_best: str | None  # validation term whose minimum picks the kept params; None: last
+
+
+def to_float_images(images_u8: jax.Array) -> jax.Array:
+    """uint8 [..., H, W, C] -> float32 in [0, 1] (datasets are stored as uint8)."""
+    return images_u8.astype(jnp.float32) / 255.0
+
+
+def make_optimizer(params, learning_rate: float, trainable: tuple[str, ...] | None):
+    """Adam on the trainable top-level modules of params['params'], zero updates elsewhere."""
+    if trainable is None:
+        return optax.adam(learning_rate)
+    modules = params["params"]
+    unknown = set(trainable) - set(modules)
+    if unknown:
+        raise ValueError(f"cannot train unknown modules {sorted(unknown)}; have {sorted(modules)}")
+    labels = {
+        "params": {
+            name: jax.tree.map(lambda _, t=(name in trainable): "train" if t else "freeze", sub)
+            for name, sub in modules.items()
+        }
+    }
+    transforms = {"train": optax.adam(learning_rate), "freeze": optax.set_to_zero()}
+    return optax.multi_transform(transforms, labels)
+
+
+def make_loss(terms_fn: TermsFn, weights: Mapping[str, float], l2: float, regulariser):
+    """loss(params, images, targets, rng) -> (scalar, metrics) for one phase."""
+
+    def loss(params, images, targets, rng):
+        means = {k: jnp.mean(v) for k, v in terms_fn(params, images, targets, rng, True).items()}
+        reg = regulariser(params)
+        total = sum(weights.get(k, 0.0) * v for k, v in means.items()) + l2 * reg
+        metrics = {f"loss/{k}": v for k, v in means.items()}
+        metrics.update({"loss/l2": reg, "loss/total": total})
+        return total, metrics
+
+    return loss
+
+
+def make_epoch(loss_fn, optimizer):
+    """Jitted (state, images [N,...] uint8, targets [N], batches [S, B] int32) -> (state, means).
+
+    The data stay on device; each step gathers its mini-batch by index.
+    """
+
+    def epoch(state: TrainState, images, targets, batches):
+        def step(state, index):
+            rng, step_rng = jax.random.split(state.rng)
+            grads, metrics = jax.grad(loss_fn, has_aux=True)(
+                state.params, to_float_images(images[index]), targets[index], step_rng
+            )
+            updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+            params = optax.apply_updates(state.params, updates)
+            return TrainState(params, opt_state, state.step + 1, rng), metrics
+
+        state, metrics = jax.lax.scan(step, state, batches)
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    return jax.jit(epoch)
+
+
+def make_validate(terms_fn: TermsFn):
+    """Jitted (params, images, targets, batches [S, B], mask [S, B]) -> mean of each term."""
+
+    def validate(params, images, targets, batches, mask):
+        def step(totals, inputs):
+            index, weight = inputs
+            terms = terms_fn(
+                params, to_float_images(images[index]), targets[index], jax.random.PRNGKey(0), False
+            )
+            return jax.tree.map(lambda t, v: t + jnp.sum(v * weight), totals, terms), None
+
+        shapes = jax.eval_shape(
+            lambda: terms_fn(
+                params,
+                to_float_images(images[batches[0]]),
+                targets[batches[0]],
+                jax.random.PRNGKey(0),
+                False,
+            )
+        )
+        zeros = jax.tree.map(lambda _: jnp.zeros(()), shapes)
+        totals = jax.lax.scan(step, zeros, (batches, mask))[0]
+        return {f"loss/{k}": v / jnp.sum(mask) for k, v in totals.items()}
+
+    return jax.jit(validate)
+
+
+def shuffled_batches(rng: np.random.Generator, indices: np.ndarray, batch_size: int) -> np.ndarray:
+    """[S, B] mini-batches of a fresh permutation (the last partial batch is dropped)."""
+    steps = len(indices) // batch_size
+    return (
+        rng.permutation(indices)[: steps * batch_size].reshape(steps, batch_size).astype(np.int32)
+    )
+
+
+def padded_batches(indices: np.ndarray, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """All indices in [S, B] batches, padded by repeating the first, with a 0/1 weight mask."""
+    steps = -(-len(indices) // batch_size)
+    padded = np.full(steps * batch_size, indices[0], np.int32)
+    padded[: len(indices)] = indices
+    mask = np.zeros(steps * batch_size, np.float32)
+    mask[: len(indices)] = 1.0
+    return padded.reshape(steps, batch_size), mask.reshape(steps, batch_size)
+
+
+def fit(
+    params,
+    terms_fn: TermsFn,
+    phases: list[Phase],
+    data: Mapping[str, Any],
+    train_index: np.ndarray,
+    val_index: np.ndarray,
+    *,
+    learning_rate: float,
+    batch_size: int,
+    l2: float,
+    regulariser,
+    seed: int,
+    log: Callable[[dict], None] = lambda record: None,
+    desc: str = "train",
+):
+    """Trains params through the phases in order; returns (params, history).
+
+    data: {'images': [N, H, W, C] uint8 (device), 'targets': [N] (device)}. Each phase starts a
+    fresh optimizer (the report reloads weights between phases) and ends on its best validation
+    parameters when select_best is set. history: one dict of metrics per epoch.
+    """
+    if len(train_index) < batch_size:
+        raise ValueError(
+            f"{len(train_index)} training samples, fewer than one batch of {batch_size}"
+        )
+    rng = np.random.default_rng(seed)
+    val_batches, val_mask = padded_batches(val_index, batch_size)
+    validate = make_validate(terms_fn)
+    history = []
+    key = jax.random.PRNGKey(seed)
+    for phase_number, phase in enumerate(phases):
+        optimizer = make_optimizer(params, learning_rate, phase.trainable)
+        epoch_fn = make_epoch(make_loss(terms_fn, phase.weights, l2, regulariser), optimizer)
+        key, phase_key = jax.random.split(key)
+        state = TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), phase_key)
+        best_value, best_params = np.inf, params
+        bar = tqdm(range(phase.epochs), desc=f"{desc} [{phase.name}]", unit="epoch", leave=False)
+        for epoch in bar:
+            start = time.perf_counter()
+            batches = shuffled_batches(rng, train_index, batch_size)
+            state, train_metrics = epoch_fn(state, data["images"], data["targets"], batches)
+            val_metrics = validate(
+                state.params, data["images"], data["targets"], val_batches, val_mask
+            )
+            train_metrics, val_metrics = jax.device_get((train_metrics, val_metrics))
+            seconds = time.perf_counter() - start
+            record = {
+                "phase": phase.name,
+                "phase_index": phase_number,
+                "epoch": epoch,
+                "seconds": seconds,
+                "samples_per_s": batches.size / seconds,
+            }
+            record.update({f"train/{k}": float(v) for k, v in train_metrics.items()})
+            record.update({f"val/{k}": float(v) for k, v in val_metrics.items()})
+            history.append(record)
+            log(record)
+            if phase.select_best:
+                value = record[f"val/loss/{phase.select_best}"]
+                if value < best_value:
+                    best_value, best_params = value, state.params
+            bar.set_postfix_str(f"train {record['train/loss/total']:.4f}")
+        params = best_params if phase.select_best else state.params
+    return params, history
