@@ -63,7 +63,9 @@ PRESETS = {
         "cpu-smoke",
         env=_SMALL_ENV,
         data=group_data.GroupDataConfig(num_runs=8, steps_per_run=16, zero_action_target=20),
-        study=group_study.StudyConfig(epochs=1, image_epochs=1, batch_size=16),
+        study=group_study.StudyConfig(
+            models=("vae1", "cnn"), epochs=1, image_epochs=1, batch_size=16
+        ),
         eval=evaluate.EvalConfig(runs=3, steps=50),
     ),
     "quick": lambda: _preset(

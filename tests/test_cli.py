@@ -21,12 +21,36 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
         "figures/dataset.png",
         "data/group_dataset.npz",
         "data/group_dataset.json",
+        "checkpoints/vae1/model.json",
+        "checkpoints/cnn/model.json",
+        "figures/vae1_losses.png",
+        "figures/vae1_reconstructions.png",
+        "figures/vae1_traversal.png",
+        "eval.json",
     ):
         assert (run / name).exists(), name
     assert json.loads((run / "config.json").read_text())["seed"] == 3
-    # A second run on the same folder reuses the dataset instead of collecting it again.
+    rows = {r["policy"]: r for r in json.loads((run / "eval.json").read_text())["rows"]}
+    assert set(rows) == {"perfect", "random", "vae1", "cnn"}
+    assert "| cnn |" in (run / "report.md").read_text()
+    # A second run on the same folder reuses every finished stage.
     assert train_cli.main(argv) == 0
-    assert "reusing" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    for stage in ("[collect] reusing", "[pretrain] reusing", "[eval] reusing"):
+        assert stage in out
+    # eval.py scores a checkpoint folder written by train.py.
+    eval_argv = [
+        "--preset",
+        "cpu-smoke",
+        "--policy",
+        str(run / "checkpoints/cnn"),
+        "--runs",
+        "2",
+        "--steps",
+        "20",
+    ]
+    assert eval_cli.main(eval_argv) == 0
+    assert "cnn" in capsys.readouterr().out
     # ... but refuses a folder made with other settings.
     assert train_cli.main(argv + ["--config.seed=4"]) == 2
     assert "different config" in capsys.readouterr().err
@@ -63,3 +87,4 @@ def test_eval_prints_table_and_writes_json(tmp_path, capsys):
 def test_eval_rejects_unknown_policy(capsys):
     assert eval_cli.main(["--policy", "ckpt/does-not-exist"]) == 2
     assert "unknown policy" in capsys.readouterr().err
+    assert eval_cli.main(["--policy", "perfect", "--runs", "0"]) == 2

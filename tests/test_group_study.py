@@ -1,0 +1,184 @@
+"""Ma's models and training procedures on tiny inputs (CPU)."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mvt_jax import evaluate, group_study, losses, pretrain
+from mvt_jax.models.cnn import CNNPolicy, ConvConfig
+from mvt_jax.models.conv_vae import VAE, VAEConfig
+
+SIZE = 32
+CFG = group_study.StudyConfig(epochs=3, image_epochs=2, batch_size=8, learning_rate=1e-3)
+
+
+@pytest.fixture(scope="module")
+def tiny_data():
+    """32 images where the action is a known function of the picture (a bright column)."""
+    rng = np.random.default_rng(0)
+    images = np.zeros((32, SIZE, SIZE, 3), np.uint8)
+    columns = rng.integers(0, SIZE, 32)
+    images[np.arange(32), :, columns, 0] = 255
+    actions = (columns / SIZE * 2 - 1).astype(np.float32)
+    arrays = {
+        "image": images,
+        "action": actions,
+        "source": np.zeros(32, np.int32),
+        "run": np.arange(32, dtype=np.int32) // 4,
+    }
+    data = {"images": jnp.asarray(images), "targets": jnp.asarray(actions)}
+    return arrays, data
+
+
+def _train(name, data, phases=None):
+    model = group_study.build_model(name, CFG, (SIZE, SIZE))
+    params = group_study.init_params(model, (SIZE, SIZE), 0)
+    trained, history = pretrain.fit(
+        params,
+        group_study.terms_fn(model),
+        phases or group_study.phases(name, CFG),
+        data,
+        np.arange(24),
+        np.arange(24, 32),
+        learning_rate=CFG.learning_rate,
+        batch_size=CFG.batch_size,
+        l2=CFG.l2,
+        regulariser=losses.l2_penalty,
+        seed=0,
+    )
+    return model, params, trained, history
+
+
+def test_output_shapes_per_table():
+    images = jnp.zeros((2, SIZE, SIZE, 3))
+    cnn = CNNPolicy(ConvConfig())
+    assert cnn.apply(cnn.init(jax.random.PRNGKey(0), images), images).shape == (2,)
+    vae = VAE(VAEConfig(), (SIZE, SIZE))
+    params = group_study.init_params(vae, (SIZE, SIZE), 0)
+    out = vae.apply(params, images, jax.random.PRNGKey(1))
+    assert out["mean"].shape == out["log_var"].shape == out["z"].shape == (2, 10)
+    assert out["image"].shape == (2, SIZE, SIZE, 3) and out["action"].shape == (2,)
+    # Any input size from 16 up decodes back to that size.
+    odd = VAE(VAEConfig(), (40, 24))
+    odd_params = group_study.init_params(odd, (40, 24), 0)
+    assert odd.apply(odd_params, jnp.zeros((1, 40, 24, 3)), jax.random.PRNGKey(0))[
+        "image"
+    ].shape == (
+        1,
+        40,
+        24,
+        3,
+    )
+    # Table 1 / 2: the trunk's 3x3 stride-2 VALID convolutions and the 2x2 pool.
+    trunk = params["params"]["encoder"]["trunk"]
+    assert trunk["conv0"]["kernel"].shape == (3, 3, 3, 32)
+    assert trunk["conv1"]["kernel"].shape == (3, 3, 32, 64)
+    flat = 3 * 3 * 64  # 32 -> conv 15 -> conv 7 -> pool 3
+    assert params["params"]["encoder"]["hidden0"]["kernel"].shape == (flat, 64)
+
+
+def test_kl_is_zero_at_the_prior_and_positive_elsewhere():
+    zeros = jnp.zeros((3, 10))
+    assert float(losses.kl_to_standard_normal(zeros, zeros)) == pytest.approx(0.0, abs=1e-7)
+    # One dim with mean 1 and log-variance 1: -0.5 * (1 + 1 - 1 - e) = 0.5 * (e - 1).
+    value = losses.kl_to_standard_normal(jnp.ones((1, 1)), jnp.ones((1, 1)))
+    assert float(value) == pytest.approx(0.5 * (np.e - 1.0), rel=1e-6)
+    assert float(losses.kl_to_standard_normal(zeros + 0.3, zeros - 0.2)) > 0
+
+
+def test_l2_penalty_covers_only_convolution_kernels():
+    params = {
+        "conv0": {"kernel": jnp.ones((2, 2)), "bias": jnp.ones(2)},
+        "dense": {"kernel": jnp.ones(3)},
+    }
+    assert float(losses.l2_penalty(params)) == 4.0
+
+
+def test_a_few_steps_lower_the_loss(tiny_data):
+    _, data = tiny_data
+    _, _, _, history = _train("cnn", data)
+    assert history[-1]["train/loss/action"] < history[0]["train/loss/action"]
+
+
+def test_procedure_2_freezes_the_encoder_and_procedure_3_trains_it(tiny_data):
+    _, data = tiny_data
+    for name in ("vae2", "vae3"):
+        image_phase, action_phase = group_study.phases(name, CFG)
+        _, _, after_image, _ = _train(name, data, [image_phase])
+        phase_b = [action_phase._replace(select_best=None)]
+        model = group_study.build_model(name, CFG, (SIZE, SIZE))
+        trained, _ = pretrain.fit(
+            after_image,
+            group_study.terms_fn(model),
+            phase_b,
+            data,
+            np.arange(24),
+            np.arange(24, 32),
+            learning_rate=CFG.learning_rate,
+            batch_size=CFG.batch_size,
+            l2=CFG.l2,
+            regulariser=losses.l2_penalty,
+            seed=0,
+        )
+        before, after = after_image["params"], trained["params"]
+        same = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), before, after)
+        encoder_same = all(jax.tree.leaves(same["encoder"]))
+        assert encoder_same == (name == "vae2"), name
+        assert not all(jax.tree.leaves(same["action_decoder"])), name
+        assert all(jax.tree.leaves(same["image_decoder"])), name  # the action phase leaves it
+
+
+def test_train_epoch_is_traced_once(tiny_data):
+    _, data = tiny_data
+    model = group_study.build_model("cnn", CFG, (SIZE, SIZE))
+    params = group_study.init_params(model, (SIZE, SIZE), 0)
+    loss = pretrain.make_loss(group_study.terms_fn(model), {"action": 1.0}, 0.0, losses.l2_penalty)
+    optimizer = pretrain.make_optimizer(params, 1e-3, None)
+    traced = chex.assert_max_traces(pretrain.make_epoch(loss, optimizer).__wrapped__, n=1)
+    epoch = jax.jit(traced)
+    state = pretrain.TrainState(
+        params, optimizer.init(params), jnp.zeros((), jnp.int32), jax.random.PRNGKey(0)
+    )
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        batches = pretrain.shuffled_batches(rng, np.arange(32), 8)
+        state, _ = epoch(state, data["images"], data["targets"], batches)
+    assert int(state.step) == 12
+
+
+def test_median_of_five_runs_is_the_third_best():
+    rows = evaluate.score_table(
+        {"perfect": np.array([10.0, 30.0, 20.0, 50.0, 40.0]), "cnn": np.array([1, 9, 3, 7, 5.0])}
+    )
+    assert rows[0]["median"] == 30.0 and rows[1]["median"] == 5.0
+    assert rows[1]["ratio_to_perfect"] == pytest.approx(5.0 / 30.0)
+
+
+def test_split_by_run_keeps_episodes_whole():
+    source = np.repeat([0, 1], 50)
+    run = np.tile(np.repeat(np.arange(10), 5), 2)
+    train, val = group_study.split_by_run(source, run, 0.2, seed=0)
+    assert len(np.intersect1d(train, val)) == 0 and len(train) + len(val) == 100
+    episodes = lambda idx: set(zip(source[idx], run[idx], strict=True))
+    assert not episodes(train) & episodes(val)
+    assert len(episodes(val)) == 4
+
+
+def test_checkpoint_round_trip_gives_identical_predictions(tiny_data, tmp_path):
+    arrays, data = tiny_data
+    for name in ("vae1", "cnn"):
+        model, _, trained, _ = _train(name, data, group_study.phases(name, CFG)[:1])
+        group_study.save_checkpoint(tmp_path / name, name, CFG, (SIZE, SIZE), trained, {})
+        loaded_name, loaded_model, loaded, _ = group_study.load_checkpoint(tmp_path / name)
+        assert loaded_name == name
+        images = pretrain.to_float_images(data["images"][:8])
+        np.testing.assert_array_equal(
+            group_study.predict_actions(model, trained, images),
+            group_study.predict_actions(loaded_model, loaded, images),
+        )
+    with pytest.raises(ValueError, match="not a model checkpoint"):
+        group_study.load_checkpoint(tmp_path)
