@@ -34,9 +34,11 @@ def tiny_data():
     return arrays, data
 
 
-def _train(name, data, phases=None):
+def _train(name, data, phases=None, params=None):
+    """Trains model `name` on 24 of the tiny samples (validating on 8) from params or an init."""
     model = group_study.build_model(name, CFG, (SIZE, SIZE))
-    params = group_study.init_params(model, (SIZE, SIZE), 0)
+    if params is None:
+        params = group_study.init_params(model, (SIZE, SIZE), 0)
     trained, history = pretrain.fit(
         params,
         group_study.terms_fn(model),
@@ -110,20 +112,7 @@ def test_procedure_2_freezes_the_encoder_and_procedure_3_trains_it(tiny_data):
         image_phase, action_phase = group_study.phases(name, CFG)
         _, _, after_image, _ = _train(name, data, [image_phase])
         phase_b = [action_phase._replace(select_best=None)]
-        model = group_study.build_model(name, CFG, (SIZE, SIZE))
-        trained, _ = pretrain.fit(
-            after_image,
-            group_study.terms_fn(model),
-            phase_b,
-            data,
-            np.arange(24),
-            np.arange(24, 32),
-            learning_rate=CFG.learning_rate,
-            batch_size=CFG.batch_size,
-            l2=CFG.l2,
-            regulariser=losses.l2_penalty,
-            seed=0,
-        )
+        _, _, trained, _ = _train(name, data, phase_b, params=after_image)
         before, after = after_image["params"], trained["params"]
         same = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), before, after)
         encoder_same = all(jax.tree.leaves(same["encoder"]))
