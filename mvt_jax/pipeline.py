@@ -1,8 +1,9 @@
 """The one-command pipeline behind train.py: a run folder and its stages.
 
-Stages so far: `collect` (the task's expert dataset). Later stages (pretraining, PPO, evaluation)
-plug in here, each skipped when its output already exists in the run folder, so re-running on the
-same folder resumes instead of starting over.
+Stages (group task): `collect` the expert dataset, `pretrain` the study's models, `evaluate` them
+in closed loop beside the perfect and random policies, then write report.md. Each stage is skipped
+when its output already exists in the run folder, so re-running on the same folder resumes instead
+of starting over (a model interrupted mid-training starts that model again). PPO plugs in next.
 """
 
 from __future__ import annotations
