@@ -56,8 +56,8 @@ def _preset(name: str, **fields) -> TrainConfig:
 
 
 # Named presets. The VAE trains slowly on a CPU (~75 samples/s at 32x32 on 2 cores, ~25 at
-# 64x64), so the CPU presets train few epochs on small images; `paper` and `gpu` are the report's
-# full study (150 epochs, 64x64) for an accelerator.
+# 64x64), so the CPU presets use small images and few models; `paper` and `gpu` are the report's
+# full study (all four models, 150 epochs, 64x64) for an accelerator.
 _SMALL_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
 PRESETS = {
     "cpu-smoke": lambda: _preset(
@@ -69,10 +69,12 @@ PRESETS = {
         ),
         eval=evaluate.EvalConfig(runs=3, steps=50),
     ),
+    # The CPU default trains the CNN alone, at Adam 1e-3 (the report's 1e-4 had barely started
+    # to learn after 30 epochs on CPU; 1e-3 reached 0.58 of the perfect policy, RESULTS.md).
     "quick": lambda: _preset(
         "quick",
         env=_SMALL_ENV,
-        study=group_study.StudyConfig(models=("vae1", "cnn"), epochs=3, image_epochs=3),
+        study=group_study.StudyConfig(models=("cnn",), epochs=30, learning_rate=1e-3),
     ),
     "paper": lambda: _preset(
         "paper", study=group_study.StudyConfig(vae=VAEConfig(image_activation="relu"))
