@@ -48,6 +48,14 @@ def main(argv: list[str] | None = None) -> int:
             if name in BUILTIN_POLICIES:
                 policies[name] = BUILTIN_POLICIES[name](cfg.env)
             elif Path(name, "model.json").exists():
+                trained_on = json.loads(Path(name, "model.json").read_text())["image_shape"]
+                size = cfg.env.image_size
+                if list(trained_on) != [size, size]:
+                    raise ValueError(
+                        f"{name} was trained on {trained_on[0]}x{trained_on[1]} images but the env "
+                        f"renders {size}x{size}: pass the preset it was trained with or "
+                        f"--config.env.image_size={trained_on[0]}"
+                    )
                 policies[Path(name).name] = group_study.checkpoint_policy(name)[1]
             else:
                 raise ValueError(

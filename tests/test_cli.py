@@ -51,6 +51,9 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
     ]
     assert eval_cli.main(eval_argv) == 0
     assert "cnn" in capsys.readouterr().out
+    # ... and refuses to roll it out in an env that renders another image size.
+    assert eval_cli.main(eval_argv + ["--config.env.image_size=48"]) == 2
+    assert "trained on 32x32" in capsys.readouterr().err
     # ... but refuses a folder made with other settings.
     assert train_cli.main(argv + ["--config.seed=4"]) == 2
     assert "different config" in capsys.readouterr().err
