@@ -142,7 +142,7 @@ def stage_collect(folder: Path, cfg: TrainConfig) -> tuple[dict[str, np.ndarray]
         "counts": counts,
         "collect_seconds": seconds,
     }
-    store.save(path, arrays, meta)
+    meta = store.save(path, arrays, meta)
     collected = sum(v for k, v in counts.items() if k.endswith("/collected"))
     log_metrics(
         folder,
@@ -154,7 +154,7 @@ def stage_collect(folder: Path, cfg: TrainConfig) -> tuple[dict[str, np.ndarray]
             "data/samples_per_s": collected / seconds,
         },
     )
-    return arrays, store.load(path)[1]
+    return arrays, meta
 
 
 def summarise_dataset(arrays: dict[str, np.ndarray], meta: dict) -> str:

@@ -71,16 +71,18 @@ def test_saved_metadata_regenerates_the_same_dataset(dataset, tmp_path):
 
     arrays, _ = dataset
     meta = {"seed": 7, "env": config_lib.to_dict(SMALL_GROUP), "data": config_lib.to_dict(DATA)}
-    path = store.save(tmp_path / "ds", arrays, meta)
-    _, saved = store.load(path)
+    store.save(tmp_path / "ds", arrays, meta)
+    _, saved = store.load(tmp_path / "ds")
     again, _ = group_data.regenerate(saved)
     assert store.checksum(again) == saved["checksum"]
 
 
 def test_store_round_trip_and_corruption_is_detected(dataset, tmp_path):
     arrays, _ = dataset
-    path = store.save(tmp_path / "ds", arrays, {"seed": 7})
+    written = store.save(tmp_path / "ds", arrays, {"seed": 7})
+    path = tmp_path / "ds.npz"
     loaded, meta = store.load(path)
+    assert meta == written
     assert meta["seed"] == 7 and store.checksum(loaded) == meta["checksum"]
     assert not list(tmp_path.glob("*.tmp"))  # written atomically
     side = tmp_path / "ds.json"

@@ -35,8 +35,8 @@ def _atomic_write(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
-def save(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Path:
-    """Writes PATH.npz and PATH.json (meta plus checksum); returns the .npz path."""
+def save(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> dict:
+    """Writes PATH.npz and PATH.json; returns the metadata written (meta plus checksum)."""
     path = Path(path).with_suffix("")
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
@@ -44,7 +44,7 @@ def save(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, 
     npz, side = path.with_suffix(".npz"), path.with_suffix(".json")
     _atomic_write(npz, lambda f: np.savez(f, **arrays))
     _atomic_write(side, lambda f: f.write(json.dumps(meta, indent=2).encode()))
-    return npz
+    return meta
 
 
 def load(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
