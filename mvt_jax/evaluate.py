@@ -5,7 +5,6 @@ policy measured in the same call as the reference."""
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable, Mapping
 
 import jax
@@ -40,8 +39,10 @@ def uniform_random_policy(cfg: GroupConfig) -> Policy:
     return lambda obs, rng: random_action(rng, cfg)
 
 
-@functools.lru_cache(maxsize=16)
 def _returns_fn(env: Env, policy: Policy, steps: int):
+    """Jitted keys [R] -> cumulative rewards [R]. Not cached: policies are fresh closures (often
+    over a checkpoint's params), so a cache would never hit and would keep them alive."""
+
     def run(key):
         k_reset, k_policy = jax.random.split(key)
         state = env.reset(k_reset)

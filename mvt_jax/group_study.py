@@ -24,6 +24,7 @@ import orbax.checkpoint as ocp
 from mvt_jax import config as config_lib
 from mvt_jax import losses, pretrain
 from mvt_jax.config import require
+from mvt_jax.data.group import to_uint8
 from mvt_jax.models.cnn import CNNPolicy, ConvConfig
 from mvt_jax.models.conv_vae import VAE, VAEConfig
 
@@ -160,8 +161,6 @@ def predict_actions(model, params, images: jax.Array) -> jax.Array:
 
 def checkpoint_policy(folder: str | Path):
     """(name, policy) for evaluate.cumulative_rewards, from a checkpoint folder."""
-    from mvt_jax.data.group import to_uint8
-
     name, model, params, _ = load_checkpoint(folder)
 
     def policy(obs, rng):

@@ -10,7 +10,6 @@ import dataclasses
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 
 from mvt_jax.config import require
 
@@ -56,7 +55,3 @@ class CNNPolicy(nn.Module):
         x = ConvTrunk(self.config, name="trunk")(images, train)
         x = nn.relu(nn.Dense(self.hidden, name="hidden")(x))
         return nn.Dense(1, name="action")(x)[:, 0]
-
-
-def count_params(params) -> int:
-    return sum(int(jnp.size(p)) for p in jax.tree.leaves(params))
