@@ -4,6 +4,8 @@ Examples:
   python train.py                                  # the `quick` preset, group task
   python train.py --preset cpu-smoke               # everything in seconds
   python train.py --config.env.num_people=6 --config.data.num_runs=200
+  python train.py --stop-after collect              # then, sharing one run folder:
+  python train.py --models vae1,cnn & python train.py --models vae2 & ...; python train.py
 """
 
 from __future__ import annotations
@@ -14,15 +16,34 @@ from mvt_jax import cli, pipeline
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = cli.parse(argv, description=__doc__, presets=list(pipeline.PRESETS))
+    args = cli.parse(
+        argv, description=__doc__, presets=list(pipeline.PRESETS), add_arguments=_add_arguments
+    )
+    models = tuple(m for m in args.rest.models.split(",") if m) if args.rest.models else None
     try:
         cfg = pipeline.make_config(args.preset, args.overrides)
+        pipeline.check_models(cfg, models)
         folder = pipeline.open_run(cfg)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    pipeline.train(cfg, folder)
+    pipeline.train(cfg, folder, stop_after=args.rest.stop_after, models=models)
     return 0
+
+
+def _add_arguments(parser) -> None:
+    parser.add_argument(
+        "--stop-after",
+        choices=pipeline.STAGES,
+        default="evaluate",
+        help="last stage to run (finished stages are reused when the run folder is reopened)",
+    )
+    parser.add_argument(
+        "--models",
+        default="",
+        help="comma-separated subset of study.models to train in this process (for parallel "
+        "processes sharing one --config.run_dir); evaluation needs every model's checkpoint",
+    )
 
 
 if __name__ == "__main__":

@@ -171,55 +171,104 @@ def checkpoint_policy(folder: str | Path):
     return name, policy
 
 
-def train_models(arrays: dict, cfg: StudyConfig, folder: Path, seed: int, log=lambda r: None):
-    """Trains every model of cfg.models on a group dataset; returns {name: checkpoint folder}.
+IMAGE_BRANCH = "image_branch"  # checkpoint of the image phase that vae2 and vae3 share
 
-    A model whose checkpoint already exists is not trained again (resuming a run).
+
+def _fit_logged(name, params, model, phase_list, cfg, data, split, seed, log):
+    start = time.perf_counter()
+    params, history = pretrain.fit(
+        params,
+        terms_fn(model),
+        phase_list,
+        data,
+        *split,
+        learning_rate=cfg.learning_rate,
+        batch_size=cfg.batch_size,
+        l2=cfg.l2,
+        regulariser=losses.l2_penalty,
+        seed=seed,
+        log=lambda record: log(dict(record, stage="pretrain", model=name)),
+        desc=name,
+    )
+    return params, history, time.perf_counter() - start
+
+
+def _image_branch(folder: Path, cfg, image_shape, data, split, seed, log):
+    """(params, history, seconds) of the image phase (KL + image) shared by vae2 and vae3.
+
+    The two procedures differ only after this phase, so it is trained once and saved: both start
+    from the same encoder (a controlled comparison) and the study costs one image phase less.
+    """
+    out = folder / IMAGE_BRANCH
+    if (out / "model.json").exists():
+        print(f"[pretrain] reusing {out}")
+        _, _, params, meta = load_checkpoint(out)
+        return params, json.loads((out / "history.json").read_text()), meta["train_seconds"]
+    model = build_model("vae2", cfg, image_shape)
+    params = init_params(model, image_shape, seed + 100)
+    first = phases("vae2", cfg)[:1]
+    params, history, seconds = _fit_logged(
+        IMAGE_BRANCH, params, model, first, cfg, data, split, seed + 100, log
+    )
+    save_checkpoint(out, "vae2", cfg, image_shape, params, {"train_seconds": seconds})
+    (out / "history.json").write_text(json.dumps(history))
+    return params, history, seconds
+
+
+def train_models(
+    arrays: dict,
+    cfg: StudyConfig,
+    folder: Path,
+    seed: int,
+    log=lambda r: None,
+    only: tuple[str, ...] | None = None,
+) -> dict[str, Path]:
+    """Trains the models of cfg.models (those in `only`, if given) on a group dataset; returns
+    {name: checkpoint folder} of every model of cfg.models whose checkpoint exists afterwards.
+
+    A model whose checkpoint already exists is not trained again (resuming a run), so separate
+    processes given disjoint `only` sets can share one run folder (benchmarks/group_study_gpu.sh).
     """
     cfg.validate()
+    unknown = [m for m in only or () if m not in cfg.models]
+    require(not unknown, f"models {unknown} are not in study.models {list(cfg.models)}")
+    folder = Path(folder)
     image_shape = tuple(arrays["image"].shape[1:3])
-    train_index, val_index = split_by_run(arrays["source"], arrays["run"], cfg.val_fraction, seed)
+    split = split_by_run(arrays["source"], arrays["run"], cfg.val_fraction, seed)
     data = {"images": jnp.asarray(arrays["image"]), "targets": jnp.asarray(arrays["action"])}
-    done = {}
     for number, name in enumerate(cfg.models):
-        out = Path(folder) / name
+        out = folder / name
         if (out / "model.json").exists():
             print(f"[pretrain] reusing {out}")
-            done[name] = out
+            continue
+        if only is not None and name not in only:
             continue
         model = build_model(name, cfg, image_shape)
-        start = time.perf_counter()
-        params, history = pretrain.fit(
-            init_params(model, image_shape, seed + 10 * number),
-            terms_fn(model),
-            phases(name, cfg),
-            data,
-            train_index,
-            val_index,
-            learning_rate=cfg.learning_rate,
-            batch_size=cfg.batch_size,
-            l2=cfg.l2,
-            regulariser=losses.l2_penalty,
-            seed=seed + number,
-            log=lambda record, name=name: log(dict(record, stage="pretrain", model=name)),
-            desc=name,
+        shared = {}
+        if name in ("vae2", "vae3"):
+            params, image_history, image_seconds = _image_branch(
+                folder, cfg, image_shape, data, split, seed, log
+            )
+            phase_list = phases(name, cfg)[1:]
+            shared = {"image_branch_seconds": image_seconds}
+        else:
+            params = init_params(model, image_shape, seed + 10 * number)
+            image_history, image_seconds = [], 0.0
+            phase_list = phases(name, cfg)
+        params, history, seconds = _fit_logged(
+            name, params, model, phase_list, cfg, data, split, seed + number, log
         )
-        seconds = time.perf_counter() - start
+        history = image_history + history
         best = min(r["val/loss/action"] for r in history if r["phase"] in ("joint", "action"))
-        save_checkpoint(
-            out,
-            name,
-            cfg,
-            image_shape,
-            params,
-            {
-                "train_seconds": seconds,
-                "best_val_action_mse": best,
-                "train_samples": int(len(train_index)),
-                "val_samples": int(len(val_index)),
-            },
-        )
+        extra = {
+            # The whole procedure's cost, as if run alone (the image phase counted in full).
+            "train_seconds": image_seconds + seconds,
+            **shared,
+            "best_val_action_mse": best,
+            "train_samples": int(len(split[0])),
+            "val_samples": int(len(split[1])),
+        }
+        save_checkpoint(out, name, cfg, image_shape, params, extra)
         (out / "history.json").write_text(json.dumps(history))
         print(f"[pretrain] {name}: best validation action MSE {best:.4f} in {seconds:.0f} s")
-        done[name] = out
-    return done
+    return {m: folder / m for m in cfg.models if (folder / m / "model.json").exists()}

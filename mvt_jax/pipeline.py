@@ -177,14 +177,25 @@ def summarise_dataset(arrays: dict[str, np.ndarray], meta: dict) -> str:
     return "\n".join(lines)
 
 
-def stage_pretrain(folder: Path, cfg: TrainConfig, arrays: dict) -> dict[str, Path]:
-    """Trains (or reuses) every model of cfg.study.models; figures per model."""
+def stage_pretrain(
+    folder: Path, cfg: TrainConfig, arrays: dict, only: tuple[str, ...] | None = None
+) -> dict[str, Path]:
+    """Trains (or reuses) the models of cfg.study.models (those in `only`, if given); figures
+    per model. Returns the checkpoints that exist."""
     checkpoints = group_study.train_models(
-        arrays, cfg.study, folder / "checkpoints", cfg.seed, log=lambda r: log_metrics(folder, r)
+        arrays,
+        cfg.study,
+        folder / "checkpoints",
+        cfg.seed,
+        log=lambda r: log_metrics(folder, r),
+        only=only,
     )
     for name, path in checkpoints.items():
+        curves = folder / "figures" / f"{name}_losses.png"
+        if curves.exists():  # drawn by the call (or the process) that trained it
+            continue
         history = json.loads((path / "history.json").read_text())
-        viz.loss_curves(history, folder / "figures" / f"{name}_losses.png", title=name)
+        viz.loss_curves(history, curves, title=name)
         if name.startswith("vae"):
             viz.vae_figures(path, arrays, folder / "figures")
     return checkpoints
@@ -222,16 +233,44 @@ def stage_evaluate(folder: Path, cfg: TrainConfig, checkpoints: dict[str, Path])
     return rows
 
 
-def train(cfg: TrainConfig, folder: Path | None = None) -> Path:
-    """Runs every stage into the run folder (see open_run); returns the folder."""
+STAGES = ("collect", "pretrain", "evaluate")
+
+
+def check_models(cfg: TrainConfig, models: tuple[str, ...] | None) -> None:
+    """ValueError unless every name in `models` is one of cfg.study.models."""
+    unknown = [m for m in models or () if m not in cfg.study.models]
+    require(not unknown, f"models {unknown} are not in study.models {list(cfg.study.models)}")
+
+
+def train(
+    cfg: TrainConfig,
+    folder: Path | None = None,
+    stop_after: str = "evaluate",
+    models: tuple[str, ...] | None = None,
+) -> Path:
+    """Runs the stages up to `stop_after` into the run folder (see open_run); returns it.
+
+    `models` trains only those of cfg.study.models in this call, so that several processes can
+    share the pretrain stage of one run folder; evaluation then waits for a call that finds
+    every checkpoint.
+    """
     cfg.validate()
+    require(stop_after in STAGES, f"stop_after must be one of {STAGES}, got {stop_after!r}")
+    check_models(cfg, models)
     folder = folder or open_run(cfg)
     print(f"run folder: {folder}")
     arrays, meta = stage_collect(folder, cfg)
     summary = summarise_dataset(arrays, meta)
     print(summary)
     figure = viz.dataset_figure(arrays, meta["data"]["heading_reset_probs"], folder / "figures")
-    checkpoints = stage_pretrain(folder, cfg, arrays)
+    if stop_after == "collect":
+        return folder
+    checkpoints = stage_pretrain(folder, cfg, arrays, only=models)
+    missing = [m for m in cfg.study.models if m not in checkpoints]
+    if stop_after == "pretrain" or missing:
+        if missing and stop_after != "pretrain":
+            print(f"[eval] waiting for {missing}: run again without --models to evaluate")
+        return folder
     rows = stage_evaluate(folder, cfg, checkpoints)
     table = evaluate.format_table(rows, cfg.eval.steps)
     print(table)
