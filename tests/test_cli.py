@@ -59,6 +59,16 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert "different config" in capsys.readouterr().err
 
 
+def test_train_stops_after_collect_and_checks_models(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["--preset", "cpu-smoke", f"--config.run_dir={run}"]
+    assert train_cli.main(argv + ["--stop-after", "collect"]) == 0
+    assert (run / "data/group_dataset.npz").exists()
+    assert not (run / "checkpoints").exists()
+    assert train_cli.main(argv + ["--models", "vae3"]) == 2  # not in the preset's models
+    assert "not in study.models" in capsys.readouterr().err
+
+
 def test_train_rejects_bad_config_before_running(capsys):
     assert train_cli.main(["--preset", "cpu-smoke", "--config.env.num_people=0"]) == 2
     assert "num_people" in capsys.readouterr().err

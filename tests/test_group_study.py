@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -171,3 +174,28 @@ def test_checkpoint_round_trip_gives_identical_predictions(tiny_data, tmp_path):
         )
     with pytest.raises(ValueError, match="not a model checkpoint"):
         group_study.load_checkpoint(tmp_path)
+
+
+def test_vae2_and_vae3_share_one_image_branch_across_calls(tiny_data, tmp_path, capsys):
+    arrays, _ = tiny_data
+    cfg = dataclasses.replace(CFG, models=("vae2", "vae3"), epochs=1, image_epochs=1)
+    # Two calls with disjoint subsets, as two processes sharing a run folder would make.
+    first = group_study.train_models(arrays, cfg, tmp_path, seed=0, only=("vae2",))
+    assert list(first) == ["vae2"]
+    second = group_study.train_models(arrays, cfg, tmp_path, seed=0, only=("vae3",))
+    assert list(second) == ["vae2", "vae3"]
+    assert "reusing" in capsys.readouterr().out  # the image branch was not trained twice
+    encoders = {
+        name: group_study.load_checkpoint(tmp_path / name)[2]["params"]["encoder"]
+        for name in ("image_branch", "vae2", "vae3")
+    }
+    assert _equal(encoders["vae2"], encoders["image_branch"])  # procedure 2 froze it
+    assert not _equal(encoders["vae3"], encoders["image_branch"])  # procedure 3 trained it
+    meta = json.loads((tmp_path / "vae3" / "model.json").read_text())
+    assert meta["train_seconds"] >= meta["image_branch_seconds"] > 0
+    with pytest.raises(ValueError, match="not in study.models"):
+        group_study.train_models(arrays, cfg, tmp_path, seed=0, only=("cnn",))
+
+
+def _equal(a, b) -> bool:
+    return all(jax.tree.leaves(jax.tree.map(np.array_equal, a, b)))
