@@ -1,0 +1,83 @@
+"""What the policy sees, computed inside the jitted, batched env step.
+
+`PolicyObservation` replaces the env's observation dict with the policy's input, so the rollout
+buffers of PPO hold only that:
+  latent      obs['state'] = mean of q(z | rendered image) of a frozen encoder (params closed
+              over, no gradient), optionally with low-dimensional keys (e.g. proprio) appended;
+  privileged  obs['state'] = the env's `privileged_state` (the upper bound);
+  pixels      obs['pixels/rgb'] = the rendered image (end-to-end PPO with brax's vision nets).
+It also scales PPO's actions from [-1, 1] to the env's units. The wrapped env must not read
+state.obs in step (brax envs recompute observations from pipeline_state).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State, Wrapper
+
+from mvt_jax import group_study, pretrain
+from mvt_jax.data.group import to_uint8
+from mvt_jax.models.conv_vae import VAE
+
+OBSERVATIONS = ("latent", "privileged", "pixels")
+Encoder = Callable[[jax.Array], jax.Array]  # float image [H, W, 3] -> z [latent]
+
+
+def frozen_encoder(checkpoint) -> tuple[Encoder, int]:
+    """(encode, latent size) from a VAE checkpoint of the group study: the mean of q(z | x) of
+    the image quantised as the training data were, with the parameters held constant."""
+    name, model, params, _ = group_study.load_checkpoint(checkpoint)
+    if not isinstance(model, VAE):
+        raise ValueError(f"{checkpoint} holds a {name} model, not a VAE: it has no latent")
+    params = jax.lax.stop_gradient(params)
+
+    def encode(image: jax.Array) -> jax.Array:
+        x = pretrain.to_float_images(to_uint8(image))[None]
+        return model.apply(params, x, method=VAE.encode)[0]
+
+    return encode, model.config.latent_dim
+
+
+class PolicyObservation(Wrapper):
+    def __init__(
+        self,
+        env: Env,
+        kind: str,
+        encode: Encoder | None = None,
+        extra_keys: Sequence[str] = (),
+        action_scale: float = 1.0,
+        image_key: str = "pixels/rgb",
+    ):
+        super().__init__(env)
+        if kind not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {kind!r}")
+        if kind == "latent" and encode is None:
+            raise ValueError("the latent observation needs an encoder")
+        self.kind, self.encode, self.extra_keys = kind, encode, tuple(extra_keys)
+        self.action_scale, self.image_key = action_scale, image_key
+
+    def observe(self, obs: dict[str, jax.Array]) -> dict[str, jax.Array]:
+        if self.kind == "pixels":
+            return {"pixels/rgb": obs[self.image_key]}
+        if self.kind == "privileged":
+            parts = [obs["privileged_state"]]
+        else:
+            parts = [jax.lax.stop_gradient(self.encode(obs[self.image_key]))]
+        parts += [jnp.ravel(obs[k]) for k in self.extra_keys]
+        return {"state": jnp.concatenate(parts, axis=-1)}
+
+    @property
+    def observation_size(self) -> dict[str, tuple[int, ...]]:
+        obs = jax.eval_shape(lambda: self.observe(self.env.reset(jax.random.PRNGKey(0)).obs))
+        return {k: v.shape for k, v in obs.items()}
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        return state.replace(obs=self.observe(state.obs))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        state = self.env.step(state, action * self.action_scale)
+        return state.replace(obs=self.observe(state.obs))

@@ -1,0 +1,224 @@
+"""brax PPO (`brax.training.agents.ppo.train` itself) on a PolicyObservation, resumable, with the
+policy saved and reloaded through orbax.
+
+A run of `train` writes into its folder:
+  checkpoints/<step>/   brax's own per-evaluation checkpoints (normaliser, policy, value params)
+  policy/               the final parameters and policy.json (what load_policy rebuilds)
+  progress.jsonl        one record per evaluation (step, eval reward, steps/s)
+An interrupted run restarts from its newest checkpoint for the remaining steps (the optimiser's
+moments start again; brax does not save them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from brax.training.acme import running_statistics
+from brax.training.agents.ppo import checkpoint as ppo_checkpoint
+from brax.training.agents.ppo import networks as ppo_networks
+from brax.training.agents.ppo import networks_vision
+from brax.training.agents.ppo import train as ppo_train
+from tqdm import tqdm
+
+from mvt_jax import compat
+from mvt_jax import config as config_lib
+from mvt_jax.config import require
+from mvt_jax.policy.observation import OBSERVATIONS
+
+compat.patch_brax()
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO on the group task. The policy is a small MLP on z (two layers, as in the papers)."""
+
+    observation: str = "latent"  # latent | privileged | pixels
+    encoder: str = "vae1"  # which study model's encoder gives the latent
+    num_timesteps: int = 300_000
+    num_envs: int = 64
+    episode_length: int = 200  # the task never ends: episodes are cut, brax bootstraps the cut
+    unroll_length: int = 10
+    batch_size: int = 64
+    num_minibatches: int = 8
+    num_updates_per_batch: int = 4
+    learning_rate: float = 1e-3
+    entropy_cost: float = 1e-3
+    discounting: float = 0.9
+    normalize_observations: bool = True
+    policy_layers: tuple[int, ...] = (64, 64)
+    value_layers: tuple[int, ...] = (64, 64)
+    num_evals: int = 10
+    num_eval_envs: int = 16
+
+    def validate(self) -> None:
+        require(
+            self.observation in OBSERVATIONS,
+            f"ppo.observation must be one of {OBSERVATIONS}, got {self.observation!r}",
+        )
+        for name in (
+            "num_timesteps",
+            "num_envs",
+            "episode_length",
+            "unroll_length",
+            "batch_size",
+            "num_minibatches",
+            "num_updates_per_batch",
+            "num_eval_envs",
+        ):
+            require(getattr(self, name) >= 1, f"ppo.{name} must be >= 1, got {getattr(self, name)}")
+        require(self.num_evals >= 1, "ppo.num_evals must be >= 1")
+        require(self.learning_rate > 0, "ppo.learning_rate must be > 0")
+        require(0 < self.discounting <= 1, "ppo.discounting must be in (0, 1]")
+        devices = jax.local_device_count()
+        require(
+            self.num_envs % devices == 0,
+            f"ppo.num_envs={self.num_envs} must be divisible by the {devices} local devices",
+        )
+        require(
+            (self.batch_size * self.num_minibatches) % self.num_envs == 0,
+            f"ppo.batch_size * ppo.num_minibatches ({self.batch_size * self.num_minibatches}) "
+            f"must be a multiple of ppo.num_envs ({self.num_envs})",
+        )
+        require(
+            self.batch_size % devices == 0,
+            f"ppo.batch_size={self.batch_size} must be divisible by the {devices} local devices",
+        )
+        require(all(n >= 1 for n in self.policy_layers + self.value_layers), "layer sizes >= 1")
+
+
+def network_factory(cfg: PPOConfig):
+    """brax's network factory for the observation kind (a partial, so brax can record it)."""
+    if cfg.observation == "pixels":
+        return functools.partial(
+            networks_vision.make_ppo_networks_vision,
+            policy_hidden_layer_sizes=cfg.policy_layers,
+            value_hidden_layer_sizes=cfg.value_layers,
+        )
+    return functools.partial(
+        ppo_networks.make_ppo_networks,
+        policy_hidden_layer_sizes=cfg.policy_layers,
+        value_hidden_layer_sizes=cfg.value_layers,
+    )
+
+
+def steps_per_iteration(cfg: PPOConfig) -> int:
+    """Env steps brax takes per training iteration (its unit of progress)."""
+    return cfg.batch_size * cfg.num_minibatches * cfg.unroll_length
+
+
+def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
+    """(path, step) of the newest complete brax checkpoint under folder/checkpoints."""
+    found = []
+    for path in (Path(folder) / "checkpoints").glob("[0-9]*"):
+        if (path / "ppo_network_config.json").exists():
+            found.append((int(path.name), path))
+    if not found:
+        return None
+    step, path = max(found)
+    return path, step
+
+
+def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, desc="ppo"):
+    """Trains PPO on `env` (a PolicyObservation) into `folder`; returns the policy folder.
+
+    Reuses a finished policy; resumes from the newest checkpoint of an interrupted run.
+    """
+    cfg.validate()
+    folder = Path(folder).resolve()
+    out = folder / "policy"
+    if (out / "policy.json").exists():
+        print(f"[ppo] reusing {out}")
+        return out
+    done_steps, restore = 0, None
+    resume = latest_checkpoint(folder)
+    if resume is not None:
+        restore, done_steps = resume
+        print(f"[ppo] resuming from {restore} ({done_steps} of {cfg.num_timesteps} steps done)")
+    remaining = max(cfg.num_timesteps - done_steps, steps_per_iteration(cfg))
+    bar = tqdm(total=cfg.num_timesteps, initial=done_steps, desc=desc, unit="step")
+    clock = {"start": time.perf_counter(), "last": done_steps}
+
+    def progress(step, metrics):
+        now = time.perf_counter()
+        total = done_steps + int(step)
+        record = {
+            "step": total,
+            "seconds": now - clock["start"],
+            **{k: float(v) for k, v in metrics.items() if np.ndim(v) == 0},
+        }
+        with open(folder / "progress.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+        log(record)
+        bar.update(total - clock["last"])
+        clock["last"] = total
+        reward = record.get("eval/episode_reward")
+        if reward is not None:
+            bar.set_postfix_str(f"eval reward {reward:.1f}")
+
+    folder.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    make_policy, params, _ = ppo_train.train(
+        environment=env,
+        num_timesteps=remaining,
+        num_envs=cfg.num_envs,
+        episode_length=cfg.episode_length,
+        unroll_length=cfg.unroll_length,
+        batch_size=cfg.batch_size,
+        num_minibatches=cfg.num_minibatches,
+        num_updates_per_batch=cfg.num_updates_per_batch,
+        learning_rate=cfg.learning_rate,
+        entropy_cost=cfg.entropy_cost,
+        discounting=cfg.discounting,
+        normalize_observations=cfg.normalize_observations,
+        network_factory=network_factory(cfg),
+        seed=seed + done_steps,  # a resumed run does not replay the same episodes
+        num_evals=cfg.num_evals,
+        num_eval_envs=cfg.num_eval_envs,
+        deterministic_eval=True,
+        progress_fn=progress,
+        save_checkpoint_path=str(folder / "checkpoints"),
+        restore_checkpoint_path=str(restore) if restore else None,
+    )
+    bar.close()
+    save_policy(out, cfg, env, params, {"train_seconds": time.perf_counter() - start})
+    return out
+
+
+def save_policy(folder: Path, cfg: PPOConfig, env, params, extra: dict) -> None:
+    """The final (normaliser, policy, value) params via orbax, and what rebuilds the network."""
+    folder = Path(folder).resolve()
+    checkpointer = ocp.PyTreeCheckpointer()
+    checkpointer.save(folder / "params", params, force=True)
+    meta = {
+        "ppo": dataclasses.asdict(cfg),
+        "observation_size": {k: list(v) for k, v in env.observation_size.items()},
+        "action_size": env.action_size,
+        **extra,
+    }
+    (folder / "policy.json").write_text(json.dumps(meta, indent=2))
+
+
+def load_policy(folder: Path, deterministic: bool = True):
+    """(policy(obs, rng) -> action in [-1, 1], params) rebuilt from a saved policy folder.
+
+    Not brax's load_policy (it fails on its own checkpoints, REFERENCE.md D): the network is
+    rebuilt from our config and the params restored as saved.
+    """
+    folder = Path(folder).resolve()
+    meta = json.loads((folder / "policy.json").read_text())
+    cfg = config_lib.from_dict(PPOConfig, meta["ppo"])
+    params = ppo_checkpoint.load(folder / "params")
+    observation_size = {k: tuple(v) for k, v in meta["observation_size"].items()}
+    kwargs = {}
+    if cfg.normalize_observations:
+        kwargs["preprocess_observations_fn"] = running_statistics.normalize
+    network = network_factory(cfg)(observation_size, meta["action_size"], **kwargs)
+    inference = ppo_networks.make_inference_fn(network)(params, deterministic=deterministic)
+    return (lambda obs, rng: inference(obs, rng)[0]), params

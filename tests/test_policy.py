@@ -1,0 +1,142 @@
+"""brax PPO through the compatibility shim, the policy-observation wrapper, policy checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import Env, State
+
+from mvt_jax import compat
+from mvt_jax.policy import ppo
+from mvt_jax.policy.observation import PolicyObservation
+
+
+class TargetEnv(Env):
+    """A trivial task: see a target t in [-1, 1], reward -(action - t)^2, a new t every step."""
+
+    def reset(self, rng):
+        target = jax.random.uniform(rng, (1,), minval=-1.0, maxval=1.0)
+        zero = jnp.zeros(())
+        return State(target, {"state": target}, zero, zero, {}, {"rng": rng})
+
+    def step(self, state, action):
+        rng, key = jax.random.split(state.info["rng"])
+        reward = -jnp.sum(jnp.square(action - state.pipeline_state))
+        target = jax.random.uniform(key, (1,), minval=-1.0, maxval=1.0)
+        info = dict(state.info, rng=rng)  # brax's wrappers keep their own keys in info
+        return state.replace(pipeline_state=target, obs={"state": target}, reward=reward, info=info)
+
+    @property
+    def observation_size(self):
+        return {"state": (1,)}
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def backend(self):
+        return "none"
+
+
+TINY = ppo.PPOConfig(
+    observation="privileged",
+    num_timesteps=40_000,
+    num_envs=16,
+    episode_length=20,
+    unroll_length=5,
+    batch_size=32,
+    num_minibatches=4,
+    num_updates_per_batch=4,
+    learning_rate=3e-3,
+    num_evals=3,
+    num_eval_envs=16,
+    policy_layers=(16, 16),
+    value_layers=(16, 16),
+)
+
+
+def test_the_shim_replicates_along_a_device_axis():
+    tree = {"a": jnp.arange(3.0), "b": jnp.float32(2.0)}
+    devices = jax.local_devices()[:1]
+    out = compat.device_put_replicated(tree, devices)
+    assert out["a"].shape == (1, 3) and out["b"].shape == (1,)
+    np.testing.assert_array_equal(jax.pmap(lambda t: t["a"] * t["b"])(out), [[0.0, 2.0, 4.0]])
+    compat.patch_brax()
+    assert hasattr(jax, "device_put_replicated")  # brax's PPO calls it
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """PPO on the trivial task (through the shim), its folder and progress records."""
+    folder = tmp_path_factory.mktemp("ppo")
+    records = []
+    policy_dir = ppo.train(TargetEnv(), TINY, folder, seed=0, log=records.append)
+    return folder, policy_dir, records
+
+
+def test_ppo_learns_the_trivial_task(trained):
+    _, _, records = trained
+    rewards = [r["eval/episode_reward"] for r in records]
+    # Random actions in [-1, 1] score E[(a - t)^2] = 2/3 per step, i.e. about -13 per 20 steps.
+    assert rewards[0] < -5.0
+    assert rewards[-1] > -2.0, rewards
+
+
+def test_a_loaded_policy_reproduces_the_saved_actions(trained):
+    folder, policy_dir, _ = trained
+    policy, params = ppo.load_policy(policy_dir)
+    obs = {"state": jnp.linspace(-1.0, 1.0, 7)[:, None]}
+    actions = policy(obs, jax.random.PRNGKey(0))
+    assert actions.shape == (7, 1)
+    # The same params through brax's own network give identical actions.
+    network = ppo.network_factory(TINY)(
+        {"state": (1,)},
+        1,
+        preprocess_observations_fn=ppo.running_statistics.normalize,
+    )
+    reference = ppo.ppo_networks.make_inference_fn(network)(params, deterministic=True)
+    np.testing.assert_array_equal(actions, reference(obs, jax.random.PRNGKey(1))[0])
+    # ... and the policy tracks the target it sees.
+    assert np.all(np.diff(actions[:, 0]) > 0), actions
+    np.testing.assert_allclose(actions[:, 0], obs["state"][:, 0], atol=0.6)
+    assert json.loads((policy_dir / "policy.json").read_text())["ppo"]["num_envs"] == 16
+    assert ppo.latest_checkpoint(folder)[1] >= TINY.num_timesteps
+
+
+def test_an_interrupted_run_resumes_from_its_last_checkpoint(trained, tmp_path):
+    folder, _, _ = trained
+    path, step = ppo.latest_checkpoint(folder)
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / path.name).symlink_to(path)
+    # Asking for 2 more iterations than were done: only those are trained.
+    more = ppo.steps_per_iteration(TINY) * 2
+    cfg = dataclasses.replace(TINY, num_timesteps=step + more, num_evals=2)
+    records = []
+    ppo.train(TargetEnv(), cfg, tmp_path, seed=0, log=records.append)
+    assert records[0]["step"] == step  # starts where the checkpoint left off
+    assert records[0]["eval/episode_reward"] > -2.0  # with the trained policy
+    assert records[-1]["step"] >= step + more
+
+
+def test_bad_ppo_configs_are_refused_before_training():
+    with pytest.raises(ValueError, match="ppo.observation"):
+        dataclasses.replace(TINY, observation="rgb").validate()
+    with pytest.raises(ValueError, match="multiple of ppo.num_envs"):
+        dataclasses.replace(TINY, num_envs=24).validate()
+    with pytest.raises(ValueError, match="num_timesteps"):
+        dataclasses.replace(TINY, num_timesteps=0).validate()
+
+
+def test_policy_observation_kinds():
+    env = PolicyObservation(TargetEnv(), "privileged", action_scale=2.0)
+    with pytest.raises(ValueError, match="needs an encoder"):
+        PolicyObservation(TargetEnv(), "latent")
+    with pytest.raises(ValueError, match="observation must be"):
+        PolicyObservation(TargetEnv(), "rgb")
+    del env
