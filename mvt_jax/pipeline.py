@@ -1,9 +1,11 @@
 """The one-command pipeline behind train.py: a run folder and its stages.
 
-Stages (group task): `collect` the expert dataset, `pretrain` the study's models, `evaluate` them
-in closed loop beside the perfect and random policies, then write report.md. Each stage is skipped
-when its output already exists in the run folder, so re-running on the same folder resumes instead
-of starting over (a model interrupted mid-training starts that model again). PPO plugs in next.
+Stages (group task): `collect` the expert dataset, `pretrain` the study's models, `ppo` on what
+each entry of `policies` sees (the frozen latent of the `ppo.encoder` model; the privileged
+state or the pixels as baselines), `evaluate` everything in closed loop beside the perfect and
+random policies, then write report.md. Each stage is skipped when its output already exists in the
+run folder, so re-running on the same folder resumes instead of starting over (a study model
+interrupted mid-training starts again; PPO continues from its newest checkpoint).
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ from mvt_jax.config import require
 from mvt_jax.data import group as group_data
 from mvt_jax.data import store
 from mvt_jax.models.conv_vae import VAEConfig
+from mvt_jax.policy import ppo
+from mvt_jax.policy.observation import OBSERVATIONS, PolicyObservation, frozen_encoder
 
 TASKS = ("group",)
 
@@ -38,6 +42,9 @@ class TrainConfig:
     env: GroupConfig = dataclasses.field(default_factory=GroupConfig)
     data: group_data.GroupDataConfig = dataclasses.field(default_factory=group_data.GroupDataConfig)
     study: group_study.StudyConfig = dataclasses.field(default_factory=group_study.StudyConfig)
+    # PPO runs, by what the policy sees (mvt_jax.policy.observation.OBSERVATIONS); () skips PPO.
+    policies: tuple[str, ...] = ("latent",)
+    ppo: ppo.PPOConfig = dataclasses.field(default_factory=ppo.PPOConfig)
     eval: evaluate.EvalConfig = dataclasses.field(default_factory=evaluate.EvalConfig)
 
     def validate(self) -> None:
@@ -48,6 +55,16 @@ class TrainConfig:
         self.env.validate()
         self.data.validate()
         self.study.validate()
+        unknown = [k for k in self.policies if k not in OBSERVATIONS]
+        require(not unknown, f"policies: unknown {unknown}; choose from {list(OBSERVATIONS)}")
+        if self.policies:
+            self.ppo.validate()
+        if "latent" in self.policies:
+            require(
+                self.ppo.encoder in self.study.models and self.ppo.encoder != "cnn",
+                f"ppo.encoder={self.ppo.encoder!r} must be a VAE of study.models "
+                f"{list(self.study.models)}",
+            )
         self.eval.validate()
 
 
@@ -56,9 +73,12 @@ def _preset(name: str, **fields) -> TrainConfig:
 
 
 # Named presets. The VAE trains slowly on a CPU (~75 samples/s at 32x32 on 2 cores, ~25 at
-# 64x64), so the CPU presets use small images and few models; `paper` and `gpu` are the report's
-# full study (all four models, 150 epochs, 64x64) for an accelerator.
+# 64x64), so the CPU presets use small images and one model; `paper` and `gpu` are the report's
+# full study (all four models, 150 epochs, 64x64) for an accelerator, plus PPO.
 _SMALL_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
+# The group VAE settings that learn (RESULTS.md): Adam 1e-3 and a KL weight of 1e-4 (the
+# report's 8 against a per-pixel image MSE collapses q(z|x) onto the prior, so z carries nothing).
+_LEARNING_STUDY = {"learning_rate": 1e-3, "kl_weight": 1e-4}
 PRESETS = {
     "cpu-smoke": lambda: _preset(
         "cpu-smoke",
@@ -67,19 +87,44 @@ PRESETS = {
         study=group_study.StudyConfig(
             models=("vae1", "cnn"), epochs=1, image_epochs=1, batch_size=16
         ),
+        ppo=ppo.PPOConfig(
+            num_timesteps=320,
+            num_envs=8,
+            episode_length=20,
+            unroll_length=5,
+            batch_size=8,
+            num_minibatches=4,
+            num_updates_per_batch=1,
+            num_evals=2,
+            num_eval_envs=4,
+            policy_layers=(16, 16),
+            value_layers=(16, 16),
+        ),
         eval=evaluate.EvalConfig(runs=3, steps=50),
     ),
-    # The CPU default trains the CNN alone, at Adam 1e-3 (the report's 1e-4 had barely started
-    # to learn after 30 epochs on CPU; 1e-3 reached 0.58 of the perfect policy, RESULTS.md).
+    # The CPU default: the joint VAE (procedure 1) for a few epochs, then PPO on its latent.
     "quick": lambda: _preset(
         "quick",
         env=_SMALL_ENV,
-        study=group_study.StudyConfig(models=("cnn",), epochs=30, learning_rate=1e-3),
+        data=group_data.GroupDataConfig(num_runs=50),
+        study=group_study.StudyConfig(models=("vae1",), epochs=5, **_LEARNING_STUDY),
+        ppo=ppo.PPOConfig(num_timesteps=200_000, num_evals=5),
     ),
     "paper": lambda: _preset(
         "paper", study=group_study.StudyConfig(vae=VAEConfig(image_activation="relu"))
     ),
-    "gpu": lambda: _preset("gpu"),
+    "gpu": lambda: _preset(
+        "gpu",
+        policies=("latent", "privileged", "pixels"),
+        ppo=ppo.PPOConfig(
+            num_timesteps=5_000_000,
+            num_envs=4096,
+            batch_size=512,
+            num_minibatches=32,
+            num_evals=10,
+            num_eval_envs=256,
+        ),
+    ),
 }
 
 
@@ -201,22 +246,61 @@ def stage_pretrain(
     return checkpoints
 
 
-def stage_evaluate(folder: Path, cfg: TrainConfig, checkpoints: dict[str, Path]) -> list[dict]:
-    """Closed-loop scores of perfect, random and every trained model (same seed, same runs)."""
+def policy_env(cfg: TrainConfig, kind: str, checkpoints: dict[str, Path]) -> PolicyObservation:
+    """The task's env as PPO of `kind` sees it, actions scaled from [-1, 1] to rad per step."""
+    encode = frozen_encoder(checkpoints[cfg.ppo.encoder])[0] if kind == "latent" else None
+    return PolicyObservation(
+        GroupOrientation(cfg.env), kind, encode, action_scale=cfg.env.max_angular_speed
+    )
+
+
+def stage_ppo(folder: Path, cfg: TrainConfig, checkpoints: dict[str, Path]) -> dict[str, Path]:
+    """Trains (or reuses, or resumes) PPO for every entry of cfg.policies -> {name: folder}."""
+    trained = {}
+    for kind in cfg.policies:
+        name = f"ppo-{kind}"
+        run_cfg = dataclasses.replace(cfg.ppo, observation=kind)
+        env = policy_env(cfg, kind, checkpoints)
+        trained[name] = ppo.train(
+            env,
+            run_cfg,
+            folder / "ppo" / kind,
+            seed=cfg.seed,
+            log=lambda r, name=name: log_metrics(folder, dict(r, stage="ppo", policy=name)),
+            desc=name,
+        )
+        viz.ppo_curve(folder / "ppo" / kind / "progress.jsonl", folder / "figures" / f"{name}.png")
+    return trained
+
+
+def ppo_policy(env: PolicyObservation, policy_dir: Path) -> evaluate.Policy:
+    """A saved PPO policy acting on the raw env observation of one world (deterministic)."""
+    act, _ = ppo.load_policy(policy_dir)
+    return lambda obs, rng: env.action_scale * act(env.observe(obs), rng)
+
+
+def stage_evaluate(
+    folder: Path, cfg: TrainConfig, checkpoints: dict[str, Path], policies: dict[str, Path]
+) -> list[dict]:
+    """Closed-loop scores of perfect, random, every study model and every PPO policy (same
+    seed, same worlds)."""
     path = folder / "eval.json"
     if path.exists():
         rows = json.loads(path.read_text())["rows"]
-        if [r["policy"] for r in rows] == ["perfect", "random", *checkpoints]:
+        if [r["policy"] for r in rows] == ["perfect", "random", *checkpoints, *policies]:
             print(f"[eval] reusing {path}")
             return rows
     env = GroupOrientation(cfg.env)
-    policies = {
+    scored = {
         "perfect": evaluate.perfect_policy(cfg.env),
         "random": evaluate.uniform_random_policy(cfg.env),
     }
     for name, checkpoint in checkpoints.items():
-        policies[name] = group_study.checkpoint_policy(checkpoint)[1]
-    returns = evaluate.score_policies(env, policies, cfg.eval, cfg.seed)
+        scored[name] = group_study.checkpoint_policy(checkpoint)[1]
+    for name, policy_dir in policies.items():
+        kind = name.removeprefix("ppo-")
+        scored[name] = ppo_policy(policy_env(cfg, kind, checkpoints), policy_dir)
+    returns = evaluate.score_policies(env, scored, cfg.eval, cfg.seed)
     rows = evaluate.score_table(returns)
     for row in rows:
         meta_path = checkpoints.get(row["policy"], Path("-")) / "model.json"
@@ -224,6 +308,9 @@ def stage_evaluate(folder: Path, cfg: TrainConfig, checkpoints: dict[str, Path])
             meta = json.loads(meta_path.read_text())
             row["train_seconds"] = meta["train_seconds"]
             row["best_val_action_mse"] = meta["best_val_action_mse"]
+        if row["policy"] in policies:
+            meta = json.loads((policies[row["policy"]] / "policy.json").read_text())
+            row["train_seconds"] = meta["train_seconds"]
     path.write_text(
         json.dumps({"runs": cfg.eval.runs, "steps": cfg.eval.steps, "rows": rows}, indent=2)
     )
@@ -233,7 +320,7 @@ def stage_evaluate(folder: Path, cfg: TrainConfig, checkpoints: dict[str, Path])
     return rows
 
 
-STAGES = ("collect", "pretrain", "evaluate")
+STAGES = ("collect", "pretrain", "ppo", "evaluate")
 
 
 def check_models(cfg: TrainConfig, models: tuple[str, ...] | None) -> None:
@@ -271,7 +358,10 @@ def train(
         if missing and stop_after != "pretrain":
             print(f"[eval] waiting for {missing}: run again without --models to evaluate")
         return folder
-    rows = stage_evaluate(folder, cfg, checkpoints)
+    policies = stage_ppo(folder, cfg, checkpoints)
+    if stop_after == "ppo":
+        return folder
+    rows = stage_evaluate(folder, cfg, checkpoints, policies)
     table = evaluate.format_table(rows, cfg.eval.steps)
     print(table)
     report = folder / "report.md"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import matplotlib
@@ -61,6 +62,27 @@ def loss_curves(history: list[dict], path: Path, title: str = "") -> Path:
         ax.set_yscale("log")
     axes[0][0].legend()
     fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def ppo_curve(progress: Path, path: Path) -> Path | None:
+    """PPO's evaluation reward (mean over the eval envs, one episode each) against env steps."""
+    if not Path(progress).exists():
+        return None
+    records = [json.loads(line) for line in Path(progress).read_text().splitlines() if line]
+    records = [r for r in records if "eval/episode_reward" in r]
+    if not records:
+        return None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(4.5, 3))
+    steps = [r["step"] for r in records]
+    ax.plot(steps, [r["eval/episode_reward"] for r in records], "o-")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("eval episode reward")
+    ax.set_title(path.stem, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)

@@ -26,12 +26,14 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
         "figures/vae1_losses.png",
         "figures/vae1_reconstructions.png",
         "figures/vae1_traversal.png",
+        "ppo/latent/policy/policy.json",
+        "figures/ppo-latent.png",
         "eval.json",
     ):
         assert (run / name).exists(), name
     assert json.loads((run / "config.json").read_text())["seed"] == 3
     rows = {r["policy"]: r for r in json.loads((run / "eval.json").read_text())["rows"]}
-    assert set(rows) == {"perfect", "random", "vae1", "cnn"}
+    assert set(rows) == {"perfect", "random", "vae1", "cnn", "ppo-latent"}
     assert "| cnn |" in (run / "report.md").read_text()
     # A second run on the same folder reuses every finished stage.
     assert train_cli.main(argv) == 0
