@@ -1,5 +1,6 @@
 """Score policies by cumulative reward in closed loop, as Ma's report does.
 
+  python eval.py runs/RUN                          # every trained policy of a run, and a GIF
   python eval.py --task group --policy perfect --runs 5 --steps 1000
   python eval.py --task group --policy random --json random.json
   python eval.py --task group --policy runs/RUN/checkpoints/vae1 --policy runs/RUN/checkpoints/cnn
@@ -18,13 +19,17 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+
 from envs.group_orientation import GroupOrientation
-from mvt_jax import cli, evaluate, group_study, pipeline
+from mvt_jax import cli, evaluate, group_study, pipeline, viz
 
 BUILTIN_POLICIES = {"perfect": evaluate.perfect_policy, "random": evaluate.uniform_random_policy}
 
 
 def _arguments(parser) -> None:
+    parser.add_argument("run_dir", nargs="?", type=Path, help="a run folder written by train.py")
+    parser.add_argument("--gif-steps", type=int, default=200, help="length of the run's GIF")
     parser.add_argument("--task", default="group", choices=pipeline.TASKS)
     parser.add_argument(
         "--policy", action="append", help="perfect, random or a checkpoint folder (repeatable)"
@@ -38,6 +43,8 @@ def _arguments(parser) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = cli.parse(argv, __doc__, list(pipeline.PRESETS), add_arguments=_arguments)
     opts = args.rest
+    if opts.run_dir is not None:
+        return evaluate_run(opts)
     names = opts.policy or ["perfect", "random"]
     try:
         cfg = pipeline.make_config(args.preset, args.overrides)
@@ -89,6 +96,42 @@ def main(argv: list[str] | None = None) -> int:
         }
         opts.json.parent.mkdir(parents=True, exist_ok=True)
         opts.json.write_text(json.dumps(payload, indent=2))
+    return 0
+
+
+def evaluate_run(opts) -> int:
+    """The results table of a run folder, baselines measured in the same call, and a GIF of its
+    best trained policy made from the environment's own frames."""
+    try:
+        if opts.policy:
+            raise ValueError("give a run folder or --policy, not both")
+        if opts.runs < 1 or opts.steps < 1 or opts.gif_steps < 1:
+            raise ValueError("--runs, --steps and --gif-steps must be >= 1")
+        cfg, checkpoints, policies = pipeline.load_run(opts.run_dir)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if not checkpoints and not policies:
+        print(f"[eval] {opts.run_dir} has no trained policy yet; scoring the baselines only")
+    eval_cfg = evaluate.EvalConfig(runs=opts.runs, steps=opts.steps)
+    rows = pipeline.score_run(cfg, checkpoints, policies, eval_cfg)
+    print(evaluate.format_table(rows, opts.steps))
+    trained = [r for r in rows if r["policy"] not in BUILTIN_POLICIES]
+    best = max(trained, key=lambda r: r["median"])["policy"] if trained else "perfect"
+    if best in policies:
+        kind = best.removeprefix("ppo-")
+        policy = pipeline.ppo_policy(pipeline.policy_env(cfg, kind, checkpoints), policies[best])
+    elif best in checkpoints:
+        policy = group_study.checkpoint_policy(checkpoints[best])[1]
+    else:
+        policy = evaluate.perfect_policy(cfg.env)
+    env = GroupOrientation(cfg.env)
+    frames = evaluate.rollout_frames(env, policy, jax.random.PRNGKey(opts.seed), opts.gif_steps)
+    gif = viz.save_gif(frames, Path(opts.run_dir) / "figures" / f"rollout-{best}.gif")
+    print(f"[eval] wrote {gif}")
+    if opts.json:
+        opts.json.parent.mkdir(parents=True, exist_ok=True)
+        opts.json.write_text(json.dumps({"run": str(opts.run_dir), "rows": rows}, indent=2))
     return 0
 
 

@@ -67,6 +67,23 @@ def cumulative_rewards(
     return np.asarray(_returns_fn(env, policy, steps)(jax.random.split(rng, runs)))
 
 
+def rollout_frames(env: Env, policy: Policy, rng: jax.Array, steps: int) -> np.ndarray:
+    """The env's own rendered frames [steps + 1, H, W, 3] of one run of `policy` (for a GIF)."""
+    k_reset, k_policy = jax.random.split(rng)
+
+    def body(state, key):
+        state = env.step(state, policy(state.obs, key))
+        return state, state.obs["pixels/rgb"]
+
+    @jax.jit
+    def run(k_reset, k_policy):
+        state = env.reset(k_reset)
+        frames = jax.lax.scan(body, state, jax.random.split(k_policy, steps))[1]
+        return jnp.concatenate([state.obs["pixels/rgb"][None], frames])
+
+    return np.asarray(run(k_reset, k_policy))
+
+
 def score_policies(
     env: Env, policies: Mapping[str, Policy], cfg: EvalConfig, seed: int
 ) -> dict[str, np.ndarray]:

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tensorboardX import SummaryWriter
 
 from envs.conversation import ConversationConfig
 from envs.group_orientation import GroupConfig, GroupOrientation
@@ -164,9 +165,25 @@ def open_run(cfg: TrainConfig) -> Path:
     return folder
 
 
+_TENSORBOARD: dict[Path, SummaryWriter] = {}
+
+
 def log_metrics(folder: Path, record: dict) -> None:
+    """Appends the record to folder/metrics.jsonl and its numbers to TensorBoard (folder/tb):
+    tags are <model or policy or stage>/<key>, x is the record's step (PPO) or epoch (study)."""
     with open(folder / "metrics.jsonl", "a") as f:
         f.write(json.dumps(record) + "\n")
+    writer = _TENSORBOARD.get(folder)
+    if writer is None:
+        writer = _TENSORBOARD[folder] = SummaryWriter(str(folder / "tb"))
+    prefix = record.get("model") or record.get("policy") or record.get("stage", "run")
+    if "phase" in record:
+        prefix = f"{prefix}/{record['phase']}"
+    step = int(record.get("step", record.get("epoch", 0)))
+    for key, value in record.items():
+        if isinstance(value, int | float) and key not in ("step", "epoch", "phase_index"):
+            writer.add_scalar(f"{prefix}/{key}", value, step)
+    writer.flush()
 
 
 def stage_collect(folder: Path, cfg: TrainConfig) -> tuple[dict[str, np.ndarray], dict]:
@@ -279,17 +296,15 @@ def ppo_policy(env: PolicyObservation, policy_dir: Path) -> evaluate.Policy:
     return lambda obs, rng: env.action_scale * act(env.observe(obs), rng)
 
 
-def stage_evaluate(
-    folder: Path, cfg: TrainConfig, checkpoints: dict[str, Path], policies: dict[str, Path]
+def score_run(
+    cfg: TrainConfig,
+    checkpoints: dict[str, Path],
+    policies: dict[str, Path],
+    eval_cfg: evaluate.EvalConfig | None = None,
 ) -> list[dict]:
-    """Closed-loop scores of perfect, random, every study model and every PPO policy (same
-    seed, same worlds)."""
-    path = folder / "eval.json"
-    if path.exists():
-        rows = json.loads(path.read_text())["rows"]
-        if [r["policy"] for r in rows] == ["perfect", "random", *checkpoints, *policies]:
-            print(f"[eval] reusing {path}")
-            return rows
+    """Closed-loop scores of perfect, random, every study model and every PPO policy, all on
+    the same worlds (same seed), with each trained policy's training time."""
+    eval_cfg = eval_cfg or cfg.eval
     env = GroupOrientation(cfg.env)
     scored = {
         "perfect": evaluate.perfect_policy(cfg.env),
@@ -300,7 +315,7 @@ def stage_evaluate(
     for name, policy_dir in policies.items():
         kind = name.removeprefix("ppo-")
         scored[name] = ppo_policy(policy_env(cfg, kind, checkpoints), policy_dir)
-    returns = evaluate.score_policies(env, scored, cfg.eval, cfg.seed)
+    returns = evaluate.score_policies(env, scored, eval_cfg, cfg.seed)
     rows = evaluate.score_table(returns)
     for row in rows:
         meta_path = checkpoints.get(row["policy"], Path("-")) / "model.json"
@@ -311,6 +326,20 @@ def stage_evaluate(
         if row["policy"] in policies:
             meta = json.loads((policies[row["policy"]] / "policy.json").read_text())
             row["train_seconds"] = meta["train_seconds"]
+    return rows
+
+
+def stage_evaluate(
+    folder: Path, cfg: TrainConfig, checkpoints: dict[str, Path], policies: dict[str, Path]
+) -> list[dict]:
+    """score_run into folder/eval.json (reused when it scored the same policies)."""
+    path = folder / "eval.json"
+    if path.exists():
+        rows = json.loads(path.read_text())["rows"]
+        if [r["policy"] for r in rows] == ["perfect", "random", *checkpoints, *policies]:
+            print(f"[eval] reusing {path}")
+            return rows
+    rows = score_run(cfg, checkpoints, policies)
     path.write_text(
         json.dumps({"runs": cfg.eval.runs, "steps": cfg.eval.steps, "rows": rows}, indent=2)
     )
@@ -318,6 +347,26 @@ def stage_evaluate(
         folder, {"stage": "eval", **{f"eval/{r['policy']}/median": r["median"] for r in rows}}
     )
     return rows
+
+
+def load_run(folder: Path) -> tuple[TrainConfig, dict[str, Path], dict[str, Path]]:
+    """(config, study checkpoints, PPO policy folders) of an existing run folder."""
+    folder = Path(folder)
+    path = folder / "config.json"
+    if not path.exists():
+        raise ValueError(f"{folder} is not a run folder (no config.json)")
+    cfg = config_lib.from_dict(TrainConfig, json.loads(path.read_text()))
+    checkpoints = {
+        m: folder / "checkpoints" / m
+        for m in cfg.study.models
+        if (folder / "checkpoints" / m / "model.json").exists()
+    }
+    policies = {
+        f"ppo-{k}": folder / "ppo" / k / "policy"
+        for k in cfg.policies
+        if (folder / "ppo" / k / "policy" / "policy.json").exists()
+    }
+    return cfg, checkpoints, policies
 
 
 STAGES = ("collect", "pretrain", "ppo", "evaluate")

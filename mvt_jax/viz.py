@@ -10,6 +10,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402  (matplotlib's own dependency)
 
 
 def dataset_figure(
@@ -65,6 +66,16 @@ def loss_curves(history: list[dict], path: Path, title: str = "") -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
+    return path
+
+
+def save_gif(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 4) -> Path:
+    """Float frames [T, H, W, 3] in [0, 1] -> an animated GIF, each pixel a scale x scale block."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pixels = np.round(np.clip(frames, 0.0, 1.0) * 255).astype(np.uint8)
+    pixels = pixels.repeat(scale, axis=1).repeat(scale, axis=2)
+    images = [Image.fromarray(f) for f in pixels]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     return path
 
 

@@ -60,6 +60,10 @@ def test_json_round_trip():
         ("env.conversation.talk_mean=0.5", "talk_mean"),
         ("data.num_runs=0", "num_runs"),
         ("task=peg", "task"),
+        ("policies=latent,rgb", "policies"),
+        ("ppo.num_envs=0", "num_envs"),
+        ("ppo.num_envs=48", "multiple of ppo.num_envs"),
+        ("ppo.encoder=cnn", "ppo.encoder"),
     ],
 )
 def test_make_config_validates_before_anything_runs(override, match):
@@ -70,6 +74,8 @@ def test_make_config_validates_before_anything_runs(override, match):
 def test_presets_are_valid_and_distinct():
     configs = {name: pipeline.make_config(name) for name in pipeline.PRESETS}
     assert configs["cpu-smoke"].env.image_size < GroupConfig().image_size
-    assert configs["quick"].data.num_runs == 100 and configs["quick"].data.steps_per_run == 64
+    assert configs["gpu"].data.num_runs == 100 and configs["gpu"].data.steps_per_run == 64
+    assert configs["quick"].policies == ("latent",)  # the default trains PPO on the latent
+    assert set(configs["gpu"].policies) == {"latent", "privileged", "pixels"}
     with pytest.raises(ValueError, match="unknown preset"):
         pipeline.make_config("huge")
