@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from envs.conversation import wrap_angle
 from mvt_jax import config as config_lib
 from mvt_jax import losses, pretrain
 from mvt_jax.config import require
@@ -29,6 +30,7 @@ from mvt_jax.models.cnn import CNNPolicy, ConvConfig
 from mvt_jax.models.conv_vae import VAE, VAEConfig
 
 MODELS = ("vae1", "vae2", "vae3", "cnn")
+ACTION_LOSSES = ("mse", "wrapped")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +48,10 @@ class StudyConfig:
     action_weight: float = 1.0
     l2: float = 5e-4
     val_fraction: float = 0.1  # of the runs (whole episodes) held out for validation
+    # "mse" is the report's; "wrapped" is 2 (1 - cos(prediction - target)), periodic in 2 pi, so
+    # a speaker behind the robot (targets near +pi and -pi) is one target, not two that average
+    # to 0; the policy then applies the prediction wrapped into [-pi, pi].
+    action_loss: str = "mse"
     vae: VAEConfig = dataclasses.field(default_factory=VAEConfig)
     cnn: ConvConfig = dataclasses.field(default_factory=ConvConfig)
 
@@ -56,6 +62,10 @@ class StudyConfig:
         require(self.batch_size >= 1, "study.batch_size must be >= 1")
         require(self.learning_rate > 0, "study.learning_rate must be > 0")
         require(0.0 < self.val_fraction < 1.0, "study.val_fraction must be in (0, 1)")
+        require(
+            self.action_loss in ACTION_LOSSES,
+            f"study.action_loss must be one of {ACTION_LOSSES}, got {self.action_loss!r}",
+        )
         for name in ("kl_weight", "image_weight", "action_weight", "l2"):
             require(getattr(self, name) >= 0, f"study.{name} must be >= 0")
         self.vae.validate()
@@ -76,12 +86,19 @@ def init_params(model, image_shape: tuple[int, int], seed: int):
     return model.init(rngs, images, jax.random.PRNGKey(seed + 2))
 
 
-def terms_fn(model):
+def action_error(predicted: jax.Array, target: jax.Array, kind: str = "mse") -> jax.Array:
+    """Per-sample action loss [B] (see StudyConfig.action_loss)."""
+    if kind == "wrapped":
+        return 2.0 * (1.0 - jnp.cos(predicted - target))
+    return jnp.square(predicted - target)
+
+
+def terms_fn(model, action_loss: str = "mse"):
     """per_sample_terms(params, images, actions, rng, train) -> {term: [B]} for the model."""
 
     def cnn_terms(params, images, actions, rng, train):
         predicted = model.apply(params, images, train, rngs={"dropout": rng})
-        return {"action": jnp.square(predicted - actions)}
+        return {"action": action_error(predicted, actions, action_loss)}
 
     def vae_terms(params, images, actions, rng, train):
         k_z, k_drop = jax.random.split(rng)
@@ -95,7 +112,7 @@ def terms_fn(model):
         return {
             "kl": kl,
             "image": jnp.mean(jnp.square(out["image"] - images), axis=(1, 2, 3)),
-            "action": jnp.square(out["action"] - actions),
+            "action": action_error(out["action"], actions, action_loss),
         }
 
     return cnn_terms if isinstance(model, CNNPolicy) else vae_terms
@@ -152,21 +169,25 @@ def load_checkpoint(folder: str | Path):
     return meta["model"], model, params, meta
 
 
-def predict_actions(model, params, images: jax.Array) -> jax.Array:
-    """Deterministic actions [B] for float images [B, H, W, 3] (VAE: from the mean latent)."""
+def predict_actions(model, params, images: jax.Array, action_loss: str = "mse") -> jax.Array:
+    """Deterministic actions [B] for float images [B, H, W, 3] (VAE: from the mean latent);
+    wrapped into [-pi, pi] for a model trained with the periodic loss."""
     if isinstance(model, CNNPolicy):
-        return model.apply(params, images, False)
-    return model.apply(params, images, method=VAE.act)
+        actions = model.apply(params, images, False)
+    else:
+        actions = model.apply(params, images, method=VAE.act)
+    return wrap_angle(actions) if action_loss == "wrapped" else actions
 
 
 def checkpoint_policy(folder: str | Path):
     """(name, policy) for evaluate.cumulative_rewards, from a checkpoint folder."""
-    name, model, params, _ = load_checkpoint(folder)
+    name, model, params, meta = load_checkpoint(folder)
+    action_loss = meta["study"].get("action_loss", "mse")
 
     def policy(obs, rng):
         # Quantise as the datasets are, so the model sees the pixels it was trained on.
         image = pretrain.to_float_images(to_uint8(obs["pixels/rgb"]))[None]
-        return predict_actions(model, params, image)
+        return predict_actions(model, params, image, action_loss)
 
     return name, policy
 
@@ -178,7 +199,7 @@ def _fit_logged(name, params, model, phase_list, cfg, data, split, seed, log):
     start = time.perf_counter()
     params, history = pretrain.fit(
         params,
-        terms_fn(model),
+        terms_fn(model, cfg.action_loss),
         phase_list,
         data,
         *split,

@@ -199,3 +199,14 @@ def test_vae2_and_vae3_share_one_image_branch_across_calls(tiny_data, tmp_path, 
 
 def _equal(a, b) -> bool:
     return all(jax.tree.leaves(jax.tree.map(np.array_equal, a, b)))
+
+
+def test_the_wrapped_action_loss_is_periodic_and_matches_mse_near_zero():
+    behind = jnp.array([np.pi - 0.1]), jnp.array([-np.pi + 0.1])  # 0.2 rad apart, via pi
+    wrapped = group_study.action_error(*behind, "wrapped")
+    np.testing.assert_allclose(wrapped, 2 * (1 - np.cos(0.2)), rtol=1e-5)
+    np.testing.assert_allclose(group_study.action_error(*behind), (2 * np.pi - 0.2) ** 2, rtol=1e-5)
+    small = jnp.array([0.01]), jnp.array([0.0])
+    np.testing.assert_allclose(group_study.action_error(*small, "wrapped"), 1e-4, rtol=1e-3)
+    with pytest.raises(ValueError, match="action_loss"):
+        dataclasses.replace(CFG, action_loss="l1").validate()
