@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 from brax.envs.base import Env, State
 
-from mvt_jax import compat
+from mvt_jax import compat, group_study, pretrain
+from mvt_jax.data.group import to_uint8
+from mvt_jax.models.conv_vae import VAE
 from mvt_jax.policy import ppo
-from mvt_jax.policy.observation import PolicyObservation
+from mvt_jax.policy.observation import PolicyObservation, frozen_encoder
 
 
 class TargetEnv(Env):
@@ -133,10 +135,44 @@ def test_bad_ppo_configs_are_refused_before_training():
         dataclasses.replace(TINY, num_timesteps=0).validate()
 
 
-def test_policy_observation_kinds():
-    env = PolicyObservation(TargetEnv(), "privileged", action_scale=2.0)
+def test_policy_observation_refuses_bad_kinds():
     with pytest.raises(ValueError, match="needs an encoder"):
         PolicyObservation(TargetEnv(), "latent")
     with pytest.raises(ValueError, match="observation must be"):
         PolicyObservation(TargetEnv(), "rgb")
-    del env
+
+
+def test_the_latent_observation_is_the_frozen_encoder_of_the_rendered_frame(group_env, tmp_path):
+    """On the group env: obs['state'] == mean of q(z | quantised frame), pixels dropped, actions
+    scaled to rad per step, and the baselines' observations."""
+    cfg = group_study.StudyConfig()
+    shape = (group_env.config.image_size,) * 2
+    model = group_study.build_model("vae1", cfg, shape)
+    params = group_study.init_params(model, shape, seed=0)
+    group_study.save_checkpoint(tmp_path / "vae1", "vae1", cfg, shape, params, {})
+    encode, latent = frozen_encoder(tmp_path / "vae1")
+    env = PolicyObservation(group_env, "latent", encode, action_scale=np.pi)
+    assert env.observation_size == {"state": (latent,)}
+
+    key = jax.random.PRNGKey(3)
+    raw, wrapped = jax.jit(group_env.reset)(key), jax.jit(env.reset)(key)
+    assert set(wrapped.obs) == {"state"}
+    frame = pretrain.to_float_images(to_uint8(raw.obs["pixels/rgb"]))[None]
+    expected = model.apply(params, frame, method=VAE.encode)[0]
+    np.testing.assert_allclose(wrapped.obs["state"], expected, rtol=1e-5, atol=1e-6)
+    # The encoder is frozen: no gradient reaches its params through the observation.
+    grad = jax.grad(lambda img: jnp.sum(env.observe({"pixels/rgb": img})["state"]))(
+        raw.obs["pixels/rgb"]
+    )
+    assert not np.any(np.asarray(grad))
+
+    # PPO's action 0.5 in [-1, 1] is a command of pi / 2 rad in the env.
+    stepped = jax.jit(env.step)(wrapped, jnp.array([0.5]))
+    direct = jax.jit(group_env.step)(raw, jnp.array([np.pi / 2]))
+    np.testing.assert_allclose(
+        stepped.pipeline_state.data.qpos, direct.pipeline_state.data.qpos, atol=1e-6
+    )
+    privileged = PolicyObservation(group_env, "privileged").observe(raw.obs)
+    np.testing.assert_array_equal(privileged["state"], raw.obs["privileged_state"])
+    pixels = PolicyObservation(group_env, "pixels").observe(raw.obs)
+    assert set(pixels) == {"pixels/rgb"} and pixels["pixels/rgb"].shape == (*shape, 3)
