@@ -77,9 +77,10 @@ def _preset(name: str, **fields) -> TrainConfig:
 # 64x64), so the CPU presets use small images and one model; `paper` and `gpu` are the report's
 # full study (all four models, 150 epochs, 64x64) for an accelerator, plus PPO.
 _SMALL_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
-# The group VAE settings that learn (RESULTS.md): Adam 1e-3 and a KL weight of 1e-4 (the
-# report's 8 against a per-pixel image MSE collapses q(z|x) onto the prior, so z carries nothing).
-_LEARNING_STUDY = {"learning_rate": 1e-3, "kl_weight": 1e-4}
+# The group settings that learn (RESULTS.md): Adam 1e-3, a KL weight of 1e-4 (the report's 8
+# against a per-pixel image MSE collapses q(z|x) onto the prior, so z carries nothing) and the
+# periodic action loss (0.73 of perfect against MSE's 0.58 for the same CNN on CPU).
+_LEARNING_STUDY = {"learning_rate": 1e-3, "kl_weight": 1e-4, "action_loss": "wrapped"}
 PRESETS = {
     "cpu-smoke": lambda: _preset(
         "cpu-smoke",
