@@ -285,11 +285,11 @@ def train_models(
             # The whole procedure's cost, as if run alone (the image phase counted in full).
             "train_seconds": image_seconds + seconds,
             **shared,
-            "best_val_action_mse": best,
+            "best_val_action_loss": best,  # in the units of study.action_loss
             "train_samples": int(len(split[0])),
             "val_samples": int(len(split[1])),
         }
         save_checkpoint(out, name, cfg, image_shape, params, extra)
         (out / "history.json").write_text(json.dumps(history))
-        print(f"[pretrain] {name}: best validation action MSE {best:.4f} in {seconds:.0f} s")
+        print(f"[pretrain] {name}: best validation action loss {best:.4f} in {seconds:.0f} s")
     return {m: folder / m for m in cfg.models if (folder / m / "model.json").exists()}

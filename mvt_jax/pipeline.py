@@ -323,7 +323,9 @@ def score_run(
         if meta_path.exists():
             meta = json.loads(meta_path.read_text())
             row["train_seconds"] = meta["train_seconds"]
-            row["best_val_action_mse"] = meta["best_val_action_mse"]
+            # Checkpoints written before study.action_loss existed name it for MSE.
+            best = meta.get("best_val_action_loss", meta.get("best_val_action_mse"))
+            row["best_val_action_loss"] = best
         if row["policy"] in policies:
             meta = json.loads((policies[row["policy"]] / "policy.json").read_text())
             row["train_seconds"] = meta["train_seconds"]

@@ -176,3 +176,17 @@ def test_the_latent_observation_is_the_frozen_encoder_of_the_rendered_frame(grou
     np.testing.assert_array_equal(privileged["state"], raw.obs["privileged_state"])
     pixels = PolicyObservation(group_env, "pixels").observe(raw.obs)
     assert set(pixels) == {"pixels/rgb"} and pixels["pixels/rgb"].shape == (*shape, 3)
+
+
+def test_a_finished_run_without_a_saved_policy_saves_its_last_checkpoint(trained, tmp_path):
+    folder, policy_dir, _ = trained
+    path, step = ppo.latest_checkpoint(folder)
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / path.name).symlink_to(path)
+    cfg = dataclasses.replace(TINY, num_timesteps=step)
+    saved = ppo.train(TargetEnv(), cfg, tmp_path, seed=0)  # nothing left to train
+    obs = {"state": jnp.linspace(-1.0, 1.0, 5)[:, None]}
+    key = jax.random.PRNGKey(0)
+    np.testing.assert_array_equal(
+        ppo.load_policy(saved)[0](obs, key), ppo.load_policy(policy_dir)[0](obs, key)
+    )

@@ -141,7 +141,11 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
     if resume is not None:
         restore, done_steps = resume
         print(f"[ppo] resuming from {restore} ({done_steps} of {cfg.num_timesteps} steps done)")
-    remaining = max(cfg.num_timesteps - done_steps, steps_per_iteration(cfg))
+        if done_steps >= cfg.num_timesteps:  # finished, but stopped before saving the policy
+            params = tuple(ppo_checkpoint.load(restore))
+            save_policy(out, cfg, env, params, {"train_seconds": None, "from": str(restore)})
+            return out
+    remaining = cfg.num_timesteps - done_steps
     bar = tqdm(total=cfg.num_timesteps, initial=done_steps, desc=desc, unit="step")
     clock = {"start": time.perf_counter(), "last": done_steps}
 
