@@ -104,12 +104,15 @@ PRESETS = {
         ),
         eval=evaluate.EvalConfig(runs=3, steps=50),
     ),
-    # The CPU default: the joint VAE (procedure 1) for a few epochs, then PPO on its latent.
+    # The CPU default: the joint VAE (procedure 1), then PPO on its latent. Sub-pixel
+    # upsampling trains the VAE ~2x faster than transposed convolutions on a CPU.
     "quick": lambda: _preset(
         "quick",
         env=_SMALL_ENV,
         data=group_data.GroupDataConfig(num_runs=50),
-        study=group_study.StudyConfig(models=("vae1",), epochs=5, **_LEARNING_STUDY),
+        study=group_study.StudyConfig(
+            models=("vae1",), epochs=30, vae=VAEConfig(upsampling="subpixel"), **_LEARNING_STUDY
+        ),
         ppo=ppo.PPOConfig(num_timesteps=200_000, num_evals=5),
     ),
     "paper": lambda: _preset(

@@ -79,53 +79,94 @@ def make_loss(terms_fn: TermsFn, weights: Mapping[str, float], l2: float, regula
     return loss
 
 
-def make_epoch(loss_fn, optimizer):
-    """Jitted (state, images [N,...] uint8, targets [N], batches [S, B] int32) -> (state, means).
+def make_step(loss_fn, optimizer):
+    """(state, images [N,...] uint8, targets [N], index [B] int32) -> (state, metrics): one
+    optimiser step on the mini-batch gathered by index (the data stay on device)."""
 
-    The data stay on device; each step gathers its mini-batch by index.
-    """
-
-    def epoch(state: TrainState, images, targets, batches):
-        def step(state, index):
-            rng, step_rng = jax.random.split(state.rng)
-            grads, metrics = jax.grad(loss_fn, has_aux=True)(
-                state.params, to_float_images(images[index]), targets[index], step_rng
-            )
-            updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-            params = optax.apply_updates(state.params, updates)
-            return TrainState(params, opt_state, state.step + 1, rng), metrics
-
-        state, metrics = jax.lax.scan(step, state, batches)
-        return state, jax.tree.map(jnp.mean, metrics)
-
-    return jax.jit(epoch)
-
-
-def make_validate(terms_fn: TermsFn):
-    """Jitted (params, images, targets, batches [S, B], mask [S, B]) -> mean of each term."""
-
-    def validate(params, images, targets, batches, mask):
-        def step(totals, inputs):
-            index, weight = inputs
-            terms = terms_fn(
-                params, to_float_images(images[index]), targets[index], jax.random.PRNGKey(0), False
-            )
-            return jax.tree.map(lambda t, v: t + jnp.sum(v * weight), totals, terms), None
-
-        shapes = jax.eval_shape(
-            lambda: terms_fn(
-                params,
-                to_float_images(images[batches[0]]),
-                targets[batches[0]],
-                jax.random.PRNGKey(0),
-                False,
-            )
+    def step(state: TrainState, images, targets, index):
+        rng, step_rng = jax.random.split(state.rng)
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(
+            state.params, to_float_images(images[index]), targets[index], step_rng
         )
-        zeros = jax.tree.map(lambda _: jnp.zeros(()), shapes)
-        totals = jax.lax.scan(step, zeros, (batches, mask))[0]
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        return TrainState(params, opt_state, state.step + 1, rng), metrics
+
+    return step
+
+
+def make_epoch(loss_fn, optimizer, scan: bool | None = None, step=None):
+    """(state, images, targets, batches [S, B]) -> (state, mean metrics) over S steps.
+
+    On accelerators the epoch is one jitted lax.scan (no per-step dispatch). On CPU it is a
+    Python loop over one jitted step: XLA's CPU backend runs these convolutions 4x (transposed)
+    to 28x (sub-pixel) slower inside a while loop than as a top-level program (RESULTS.md).
+    `scan` forces either; `step` replaces make_step's (tests wrap it to count traces).
+    """
+    step = step or make_step(loss_fn, optimizer)
+    if scan is None:
+        scan = jax.default_backend() != "cpu"
+    if scan:
+
+        @jax.jit
+        def scanned(state: TrainState, images, targets, batches):
+            def body(state, index):
+                return step(state, images, targets, index)
+
+            state, metrics = jax.lax.scan(body, state, batches)
+            return state, jax.tree.map(jnp.mean, metrics)
+
+        return scanned
+
+    jitted = jax.jit(step)
+
+    def looped(state: TrainState, images, targets, batches):
+        records = []
+        for index in np.asarray(batches):
+            state, metrics = jitted(state, images, targets, index)
+            records.append(metrics)
+        return state, jax.tree.map(lambda *v: jnp.mean(jnp.stack(v)), *records)
+
+    return looped
+
+
+def make_validate(terms_fn: TermsFn, scan: bool | None = None):
+    """(params, images, targets, batches [S, B], mask [S, B]) -> mean of each term over the
+    unmasked samples; a jitted scan on accelerators, a loop over a jitted batch on CPU (as
+    make_epoch, for the same reason)."""
+
+    def batch_totals(params, images, targets, index, weight):
+        terms = terms_fn(
+            params, to_float_images(images[index]), targets[index], jax.random.PRNGKey(0), False
+        )
+        return jax.tree.map(lambda v: jnp.sum(v * weight), terms)
+
+    def finish(totals, mask):
         return {f"loss/{k}": v / jnp.sum(mask) for k, v in totals.items()}
 
-    return jax.jit(validate)
+    if scan is None:
+        scan = jax.default_backend() != "cpu"
+    if scan:
+
+        @jax.jit
+        def scanned(params, images, targets, batches, mask):
+            def body(totals, inputs):
+                part = batch_totals(params, images, targets, *inputs)
+                return jax.tree.map(jnp.add, totals, part), None
+
+            first = jax.eval_shape(batch_totals, params, images, targets, batches[0], mask[0])
+            zeros = jax.tree.map(lambda _: jnp.zeros(()), first)
+            return finish(jax.lax.scan(body, zeros, (batches, mask))[0], mask)
+
+        return scanned
+
+    jitted = jax.jit(batch_totals)
+
+    def looped(params, images, targets, batches, mask):
+        parts = [jitted(params, images, targets, i, w) for i, w in zip(batches, mask, strict=True)]
+        return finish(jax.tree.map(lambda *v: sum(v), *parts), jnp.asarray(mask))
+
+    return looped
 
 
 def shuffled_batches(rng: np.random.Generator, indices: np.ndarray, batch_size: int) -> np.ndarray:

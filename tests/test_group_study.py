@@ -13,7 +13,7 @@ import pytest
 
 from mvt_jax import evaluate, group_study, losses, pretrain
 from mvt_jax.models.cnn import CNNPolicy, ConvConfig
-from mvt_jax.models.conv_vae import VAE, VAEConfig
+from mvt_jax.models.conv_vae import VAE, VAEConfig, depth_to_space
 
 SIZE = 32
 CFG = group_study.StudyConfig(epochs=3, image_epochs=2, batch_size=8, learning_rate=1e-3)
@@ -67,23 +67,31 @@ def test_output_shapes_per_table():
     out = vae.apply(params, images, jax.random.PRNGKey(1))
     assert out["mean"].shape == out["log_var"].shape == out["z"].shape == (2, 10)
     assert out["image"].shape == (2, SIZE, SIZE, 3) and out["action"].shape == (2,)
-    # Any input size from 16 up decodes back to that size.
-    odd = VAE(VAEConfig(), (40, 24))
-    odd_params = group_study.init_params(odd, (40, 24), 0)
-    assert odd.apply(odd_params, jnp.zeros((1, 40, 24, 3)), jax.random.PRNGKey(0))[
-        "image"
-    ].shape == (
-        1,
-        40,
-        24,
-        3,
-    )
+    # Any input size from 16 up decodes back to that size, with either kind of upsampling.
+    for upsampling in ("transpose", "subpixel"):
+        odd = VAE(VAEConfig(upsampling=upsampling), (40, 24))
+        odd_params = group_study.init_params(odd, (40, 24), 0)
+        decoded = odd.apply(odd_params, jnp.zeros((1, 40, 24, 3)), jax.random.PRNGKey(0))
+        assert decoded["image"].shape == (1, 40, 24, 3), upsampling
     # Table 1 / 2: the trunk's 3x3 stride-2 VALID convolutions and the 2x2 pool.
     trunk = params["params"]["encoder"]["trunk"]
     assert trunk["conv0"]["kernel"].shape == (3, 3, 3, 32)
     assert trunk["conv1"]["kernel"].shape == (3, 3, 32, 64)
     flat = 3 * 3 * 64  # 32 -> conv 15 -> conv 7 -> pool 3
     assert params["params"]["encoder"]["hidden0"]["kernel"].shape == (flat, 64)
+
+
+def test_subpixel_upsampling_puts_each_low_res_pixel_in_its_2x2_block():
+    """The rearrangement after the sub-pixel convolution: channel block k of low-res pixel
+    (i, j) becomes high-res pixel (2i + k // 2, 2j + k % 2)."""
+    b, h, w, f = 1, 2, 3, 5
+    x = jnp.arange(b * h * w * 4 * f, dtype=jnp.float32).reshape(b, h, w, 4 * f)
+    up = depth_to_space(x)
+    assert up.shape == (b, 2 * h, 2 * w, f)
+    for i, j, k in [(0, 0, 0), (1, 2, 3), (0, 1, 2), (1, 0, 1)]:
+        np.testing.assert_array_equal(
+            up[0, 2 * i + k // 2, 2 * j + k % 2], x[0, i, j, k * f : (k + 1) * f]
+        )
 
 
 def test_kl_is_zero_at_the_prior_and_positive_elsewhere():
@@ -125,21 +133,26 @@ def test_procedure_2_freezes_the_encoder_and_procedure_3_trains_it(tiny_data):
 
 
 def test_train_epoch_is_traced_once(tiny_data):
+    """Both epoch forms (the accelerator's scan, the CPU's loop over a jitted step) compile the
+    step once however many epochs run."""
     _, data = tiny_data
     model = group_study.build_model("cnn", CFG, (SIZE, SIZE))
     params = group_study.init_params(model, (SIZE, SIZE), 0)
     loss = pretrain.make_loss(group_study.terms_fn(model), {"action": 1.0}, 0.0, losses.l2_penalty)
     optimizer = pretrain.make_optimizer(params, 1e-3, None)
-    traced = chex.assert_max_traces(pretrain.make_epoch(loss, optimizer).__wrapped__, n=1)
-    epoch = jax.jit(traced)
-    state = pretrain.TrainState(
-        params, optimizer.init(params), jnp.zeros((), jnp.int32), jax.random.PRNGKey(0)
-    )
-    rng = np.random.default_rng(0)
-    for _ in range(3):
-        batches = pretrain.shuffled_batches(rng, np.arange(32), 8)
-        state, _ = epoch(state, data["images"], data["targets"], batches)
-    assert int(state.step) == 12
+    for scan in (True, False):
+        chex.clear_trace_counter()  # chex counts by function, and both forms share make_step's
+        step = chex.assert_max_traces(pretrain.make_step(loss, optimizer), n=1)
+        epoch = pretrain.make_epoch(loss, optimizer, scan=scan, step=step)
+        state = pretrain.TrainState(
+            params, optimizer.init(params), jnp.zeros((), jnp.int32), jax.random.PRNGKey(0)
+        )
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            batches = pretrain.shuffled_batches(rng, np.arange(32), 8)
+            state, metrics = epoch(state, data["images"], data["targets"], batches)
+        assert int(state.step) == 12, scan
+        assert np.isfinite(float(metrics["loss/total"])), scan
 
 
 def test_median_of_five_runs_is_the_third_best():
@@ -210,3 +223,18 @@ def test_the_wrapped_action_loss_is_periodic_and_matches_mse_near_zero():
     np.testing.assert_allclose(group_study.action_error(*small, "wrapped"), 1e-4, rtol=1e-3)
     with pytest.raises(ValueError, match="action_loss"):
         dataclasses.replace(CFG, action_loss="l1").validate()
+
+
+def test_validation_is_the_same_as_a_scan_and_as_a_loop(tiny_data):
+    _, data = tiny_data
+    model = group_study.build_model("vae1", CFG, (SIZE, SIZE))
+    params = group_study.init_params(model, (SIZE, SIZE), 0)
+    batches, mask = pretrain.padded_batches(np.arange(20), 8)  # 3 batches, the last padded
+    results = [
+        pretrain.make_validate(group_study.terms_fn(model), scan=scan)(
+            params, data["images"], data["targets"], batches, mask
+        )
+        for scan in (True, False)
+    ]
+    for key in results[0]:
+        np.testing.assert_allclose(results[0][key], results[1][key], rtol=1e-5)

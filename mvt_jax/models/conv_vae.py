@@ -30,6 +30,10 @@ class VAEConfig:
     deconv_features: tuple[int, ...] = (64, 32)  # then a last transposed conv to 3 channels
     # The report's last layer is a ReLU; a sigmoid keeps reconstructions inside [0, 1].
     image_activation: Literal["relu", "sigmoid"] = "sigmoid"
+    # How each x2 step of the decoder upsamples: the report's stride-2 transposed convolution, or
+    # a 3x3 convolution to 4x the channels rearranged into a 2x2 block of pixels (sub-pixel):
+    # same output shapes and receptive field, ordinary convolutions (see RESULTS.md for speed).
+    upsampling: Literal["transpose", "subpixel"] = "transpose"
 
     def validate(self) -> None:
         self.conv.validate()
@@ -37,6 +41,9 @@ class VAEConfig:
         require(self.decoder_channels >= 1, "model.decoder_channels must be >= 1")
         require(
             self.image_activation in ("relu", "sigmoid"), "model.image_activation: relu|sigmoid"
+        )
+        require(
+            self.upsampling in ("transpose", "subpixel"), "model.upsampling: transpose|subpixel"
         )
 
 
@@ -70,13 +77,24 @@ class ImageDecoder(nn.Module):
         x = nn.Dropout(cfg.conv.dropout, deterministic=not train)(x)
         x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)  # UpSampling2D, nearest
         for i, features in enumerate(cfg.deconv_features):
-            deconv = nn.ConvTranspose(
-                features, (3, 3), strides=(2, 2), padding="SAME", name=f"deconv{i}"
-            )
-            x = nn.relu(deconv(x))
-        last = nn.ConvTranspose(3, (3, 3), strides=(2, 2), padding="SAME", name="deconv_out")
-        x = last(x)[:, : self.image_shape[0], : self.image_shape[1]]
+            x = nn.relu(self._upsample(x, features, f"deconv{i}"))
+        x = self._upsample(x, 3, "deconv_out")[:, : self.image_shape[0], : self.image_shape[1]]
         return nn.sigmoid(x) if cfg.image_activation == "sigmoid" else nn.relu(x)
+
+    def _upsample(self, x: jax.Array, features: int, name: str) -> jax.Array:
+        """[B, h, w, C] -> [B, 2h, 2w, features]."""
+        if self.config.upsampling == "transpose":
+            return nn.ConvTranspose(features, (3, 3), strides=(2, 2), padding="SAME", name=name)(x)
+        return depth_to_space(nn.Conv(4 * features, (3, 3), padding="SAME", name=name)(x))
+
+
+def depth_to_space(x: jax.Array) -> jax.Array:
+    """[B, h, w, 4F] -> [B, 2h, 2w, F]: channel block k of pixel (i, j) goes to pixel
+    (2i + k // 2, 2j + k % 2)."""
+    b, h, w, c = x.shape
+    f = c // 4
+    x = x.reshape(b, h, w, 2, 2, f).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, 2 * h, 2 * w, f)
 
 
 class VAE(nn.Module):
