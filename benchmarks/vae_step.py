@@ -1,9 +1,11 @@
-"""Time one jitted gradient of the group VAE's loss (KL + image + action) per decoder upsampling.
+"""Time the group VAE's training step per decoder upsampling and per epoch form.
 
   python benchmarks/vae_step.py [--sizes 32 64] [--batch 32] [--reps 10]
 
-Reports the compile time and the median of `reps` calls after it, for the report's stride-2
-transposed convolutions and for sub-pixel upsampling (VAEConfig.upsampling).
+For the report's stride-2 transposed convolutions and for sub-pixel upsampling
+(VAEConfig.upsampling): one jitted gradient of the vae1 loss (compile time, then the median of
+`reps` calls), and the time per step of a `reps`-step epoch as pretrain.make_epoch builds it,
+as one jitted lax.scan and as a Python loop over a jitted step (the CPU default).
 """
 
 from __future__ import annotations
@@ -13,8 +15,9 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from mvt_jax import group_study
+from mvt_jax import group_study, losses, pretrain
 from mvt_jax.models.conv_vae import VAEConfig
 
 
@@ -43,6 +46,31 @@ def time_gradient(size: int, upsampling: str, batch: int, reps: int) -> tuple[fl
     return compile_s, sorted(times)[len(times) // 2]
 
 
+def time_epoch(size: int, upsampling: str, batch: int, steps: int, scan: bool) -> float:
+    """Seconds per step of a second call of a `steps`-step epoch (the first one compiles)."""
+    cfg = group_study.StudyConfig(vae=VAEConfig(upsampling=upsampling))
+    model = group_study.build_model("vae1", cfg, (size, size))
+    params = group_study.init_params(model, (size, size), 0)
+    weights = group_study.phases("vae1", cfg)[0].weights
+    loss = pretrain.make_loss(group_study.terms_fn(model), weights, cfg.l2, losses.l2_penalty)
+    optimizer = pretrain.make_optimizer(params, 1e-3, None)
+    epoch = pretrain.make_epoch(loss, optimizer, scan=scan)
+    count = batch * steps
+    rng = np.random.default_rng(0)
+    images = jnp.asarray(rng.integers(0, 256, (count, size, size, 3), dtype=np.uint8))
+    targets = jnp.zeros(count)
+    batches = np.arange(count, dtype=np.int32).reshape(steps, batch)
+    state = pretrain.TrainState(
+        params, optimizer.init(params), jnp.zeros((), jnp.int32), jax.random.PRNGKey(0)
+    )
+    state, _ = epoch(state, images, targets, batches)
+    jax.block_until_ready(state.params)
+    start = time.perf_counter()
+    state, _ = epoch(state, images, targets, batches)
+    jax.block_until_ready(state.params)
+    return (time.perf_counter() - start) / steps
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes", type=int, nargs="+", default=[32, 64])
@@ -54,9 +82,12 @@ def main() -> None:
     for size in args.sizes:
         for upsampling in ("transpose", "subpixel"):
             compile_s, median = time_gradient(size, upsampling, args.batch, args.reps)
+            scanned = time_epoch(size, upsampling, args.batch, args.reps, scan=True)
+            looped = time_epoch(size, upsampling, args.batch, args.reps, scan=False)
             print(
                 f"{size}x{size} {upsampling:9s} batch {args.batch}: {median * 1e3:7.1f} ms per "
-                f"gradient (compile {compile_s:.1f} s)"
+                f"gradient (compile {compile_s:.1f} s); per epoch step {scanned * 1e3:7.1f} ms "
+                f"as a scan, {looped * 1e3:7.1f} ms as a loop"
             )
 
 
