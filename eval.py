@@ -114,19 +114,14 @@ def evaluate_run(opts) -> int:
     if not checkpoints and not policies:
         print(f"[eval] {opts.run_dir} has no trained policy yet; scoring the baselines only")
     eval_cfg = evaluate.EvalConfig(runs=opts.runs, steps=opts.steps)
-    rows = pipeline.score_run(cfg, checkpoints, policies, eval_cfg)
+    env = GroupOrientation(cfg.env)
+    scored = pipeline.run_policies(cfg, env, checkpoints, policies)
+    rows = pipeline.score_run(cfg, checkpoints, policies, eval_cfg, env, scored)
     print(evaluate.format_table(rows, opts.steps))
     trained = [r for r in rows if r["policy"] not in BUILTIN_POLICIES]
     best = max(trained, key=lambda r: r["median"])["policy"] if trained else "perfect"
-    if best in policies:
-        kind = best.removeprefix("ppo-")
-        policy = pipeline.ppo_policy(pipeline.policy_env(cfg, kind, checkpoints), policies[best])
-    elif best in checkpoints:
-        policy = group_study.checkpoint_policy(checkpoints[best])[1]
-    else:
-        policy = evaluate.perfect_policy(cfg.env)
-    env = GroupOrientation(cfg.env)
-    frames = evaluate.rollout_frames(env, policy, jax.random.PRNGKey(opts.seed), opts.gif_steps)
+    key = jax.random.PRNGKey(opts.seed)
+    frames = evaluate.rollout_frames(env, scored[best], key, opts.gif_steps)
     gif = viz.save_gif(frames, Path(opts.run_dir) / "figures" / f"rollout-{best}.gif")
     print(f"[eval] wrote {gif}")
     if opts.json:

@@ -292,4 +292,9 @@ def train_models(
         save_checkpoint(out, name, cfg, image_shape, params, extra)
         (out / "history.json").write_text(json.dumps(history))
         print(f"[pretrain] {name}: best validation action loss {best:.4f} in {seconds:.0f} s")
-    return {m: folder / m for m in cfg.models if (folder / m / "model.json").exists()}
+    return existing_checkpoints(folder, cfg.models)
+
+
+def existing_checkpoints(folder: Path, models) -> dict[str, Path]:
+    """{name: checkpoint folder} of the models whose checkpoint is complete under folder."""
+    return {m: Path(folder) / m for m in models if (Path(folder) / m / "model.json").exists()}

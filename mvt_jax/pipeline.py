@@ -73,9 +73,10 @@ def _preset(name: str, **fields) -> TrainConfig:
     return dataclasses.replace(TrainConfig(preset=name), **fields)
 
 
-# Named presets. The VAE trains slowly on a CPU (~75 samples/s at 32x32 on 2 cores, ~25 at
-# 64x64), so the CPU presets use small images and one model; `paper` and `gpu` are the report's
-# full study (all four models, 150 epochs, 64x64) for an accelerator, plus PPO.
+# Named presets. The VAE trains slowly on a CPU (~1,100 samples/s at 32x32 on 2 cores with
+# sub-pixel upsampling, RESULTS.md), so the CPU presets use small images and one model; `paper`
+# and `gpu` are the report's full study (all four models, 150 epochs, 64x64) for an accelerator,
+# plus PPO.
 _SMALL_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
 # The group settings that learn (RESULTS.md): Adam 1e-3, a KL weight of 1e-4 (the report's 8
 # against a per-pixel image MSE collapses q(z|x) onto the prior, so z carries nothing) and the
@@ -267,11 +268,14 @@ def stage_pretrain(
     return checkpoints
 
 
-def policy_env(cfg: TrainConfig, kind: str, checkpoints: dict[str, Path]) -> PolicyObservation:
-    """The task's env as PPO of `kind` sees it, actions scaled from [-1, 1] to rad per step."""
+def policy_env(
+    cfg: TrainConfig, kind: str, checkpoints: dict[str, Path], env: GroupOrientation | None = None
+) -> PolicyObservation:
+    """The task's env (`env`, or a new one) as PPO of `kind` sees it, actions scaled from
+    [-1, 1] to rad per step."""
     encode = frozen_encoder(checkpoints[cfg.ppo.encoder])[0] if kind == "latent" else None
     return PolicyObservation(
-        GroupOrientation(cfg.env), kind, encode, action_scale=cfg.env.max_angular_speed
+        env or GroupOrientation(cfg.env), kind, encode, action_scale=cfg.env.max_angular_speed
     )
 
 
@@ -300,16 +304,14 @@ def ppo_policy(env: PolicyObservation, policy_dir: Path) -> evaluate.Policy:
     return lambda obs, rng: env.action_scale * act(env.observe(obs), rng)
 
 
-def score_run(
+def run_policies(
     cfg: TrainConfig,
+    env: GroupOrientation,
     checkpoints: dict[str, Path],
     policies: dict[str, Path],
-    eval_cfg: evaluate.EvalConfig | None = None,
-) -> list[dict]:
-    """Closed-loop scores of perfect, random, every study model and every PPO policy, all on
-    the same worlds (same seed), with each trained policy's training time."""
-    eval_cfg = eval_cfg or cfg.eval
-    env = GroupOrientation(cfg.env)
+) -> dict[str, evaluate.Policy]:
+    """{name: policy on env's raw observations}: perfect, random, every study model and every
+    PPO policy of a run."""
     scored = {
         "perfect": evaluate.perfect_policy(cfg.env),
         "random": evaluate.uniform_random_policy(cfg.env),
@@ -318,8 +320,23 @@ def score_run(
         scored[name] = group_study.checkpoint_policy(checkpoint)[1]
     for name, policy_dir in policies.items():
         kind = name.removeprefix("ppo-")
-        scored[name] = ppo_policy(policy_env(cfg, kind, checkpoints), policy_dir)
-    returns = evaluate.score_policies(env, scored, eval_cfg, cfg.seed)
+        scored[name] = ppo_policy(policy_env(cfg, kind, checkpoints, env), policy_dir)
+    return scored
+
+
+def score_run(
+    cfg: TrainConfig,
+    checkpoints: dict[str, Path],
+    policies: dict[str, Path],
+    eval_cfg: evaluate.EvalConfig | None = None,
+    env: GroupOrientation | None = None,
+    scored: dict[str, evaluate.Policy] | None = None,
+) -> list[dict]:
+    """Closed-loop scores of run_policies (or `scored`, built by it for `env`), all on the same
+    worlds (same seed), with each trained policy's training time."""
+    env = env or GroupOrientation(cfg.env)
+    scored = scored or run_policies(cfg, env, checkpoints, policies)
+    returns = evaluate.score_policies(env, scored, eval_cfg or cfg.eval, cfg.seed)
     rows = evaluate.score_table(returns)
     for row in rows:
         meta_path = checkpoints.get(row["policy"], Path("-")) / "model.json"
@@ -362,15 +379,11 @@ def load_run(folder: Path) -> tuple[TrainConfig, dict[str, Path], dict[str, Path
     if not path.exists():
         raise ValueError(f"{folder} is not a run folder (no config.json)")
     cfg = config_lib.from_dict(TrainConfig, json.loads(path.read_text()))
-    checkpoints = {
-        m: folder / "checkpoints" / m
-        for m in cfg.study.models
-        if (folder / "checkpoints" / m / "model.json").exists()
-    }
+    checkpoints = group_study.existing_checkpoints(folder / "checkpoints", cfg.study.models)
     policies = {
-        f"ppo-{k}": folder / "ppo" / k / "policy"
+        f"ppo-{k}": ppo.policy_folder(folder / "ppo" / k)
         for k in cfg.policies
-        if (folder / "ppo" / k / "policy" / "policy.json").exists()
+        if (ppo.policy_folder(folder / "ppo" / k) / "policy.json").exists()
     }
     return cfg, checkpoints, policies
 
@@ -404,7 +417,9 @@ def train(
     arrays, meta = stage_collect(folder, cfg)
     summary = summarise_dataset(arrays, meta)
     print(summary)
-    figure = viz.dataset_figure(arrays, meta["data"]["heading_reset_probs"], folder / "figures")
+    figure = folder / "figures" / "dataset.png"
+    if not figure.exists():  # once per run, not per resuming or parallel process
+        viz.dataset_figure(arrays, meta["data"]["heading_reset_probs"], folder / "figures")
     if stop_after == "collect":
         return folder
     checkpoints = stage_pretrain(folder, cfg, arrays, only=models)

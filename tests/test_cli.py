@@ -56,6 +56,12 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
     # ... and refuses to roll it out in an env that renders another image size.
     assert eval_cli.main(eval_argv + ["--config.env.image_size=48"]) == 2
     assert "trained on 32x32" in capsys.readouterr().err
+    # eval.py RUN_DIR scores every policy of the run and writes a GIF of the best one.
+    run_argv = [str(run), "--runs", "2", "--steps", "20", "--gif-steps", "4"]
+    assert eval_cli.main(run_argv) == 0
+    out = capsys.readouterr().out
+    assert "ppo-latent" in out and "vae1" in out and "perfect" in out
+    assert list((run / "figures").glob("rollout-*.gif"))
     # ... but refuses a folder made with other settings.
     assert train_cli.main(argv + ["--config.seed=4"]) == 2
     assert "different config" in capsys.readouterr().err

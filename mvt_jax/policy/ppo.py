@@ -96,21 +96,22 @@ class PPOConfig:
 def network_factory(cfg: PPOConfig):
     """brax's network factory for the observation kind (a partial, so brax can record it)."""
     if cfg.observation == "pixels":
-        return functools.partial(
-            networks_vision.make_ppo_networks_vision,
-            policy_hidden_layer_sizes=cfg.policy_layers,
-            value_hidden_layer_sizes=cfg.value_layers,
-        )
+        make = networks_vision.make_ppo_networks_vision
+    else:
+        make = ppo_networks.make_ppo_networks
     return functools.partial(
-        ppo_networks.make_ppo_networks,
-        policy_hidden_layer_sizes=cfg.policy_layers,
-        value_hidden_layer_sizes=cfg.value_layers,
+        make, policy_hidden_layer_sizes=cfg.policy_layers, value_hidden_layer_sizes=cfg.value_layers
     )
 
 
 def steps_per_iteration(cfg: PPOConfig) -> int:
     """Env steps brax takes per training iteration (its unit of progress)."""
     return cfg.batch_size * cfg.num_minibatches * cfg.unroll_length
+
+
+def policy_folder(run: Path) -> Path:
+    """Where `train` saves the final policy of a PPO run folder."""
+    return Path(run) / "policy"
 
 
 def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
@@ -132,7 +133,7 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
     """
     cfg.validate()
     folder = Path(folder).resolve()
-    out = folder / "policy"
+    out = policy_folder(folder)
     if (out / "policy.json").exists():
         print(f"[ppo] reusing {out}")
         return out
@@ -201,7 +202,7 @@ def save_policy(folder: Path, cfg: PPOConfig, env, params, extra: dict) -> None:
     checkpointer = ocp.PyTreeCheckpointer()
     checkpointer.save(folder / "params", params, force=True)
     meta = {
-        "ppo": dataclasses.asdict(cfg),
+        "ppo": config_lib.to_dict(cfg),
         "observation_size": {k: list(v) for k, v in env.observation_size.items()},
         "action_size": env.action_size,
         **extra,
