@@ -1,0 +1,150 @@
+"""Batched camera renderer for MJX scenes: RGB, depth, segmentation and exact optical flow.
+
+    renderer = Renderer(mj_model, RenderConfig(camera="front", height=64, width=64))
+    frame = jax.vmap(renderer.render)(mjx_data)          # thousands of worlds at once
+    flow, mask = jax.vmap(renderer.optical_flow)(data_t, data_t1, frame_t, frame_t1)
+
+Static things (geom types, sizes, colours, mesh planes, intrinsics, lights) are read from the
+compiled `mujoco.MjModel` when the renderer is built, so bad input fails before tracing; poses come
+from the (batched) `mjx.Data`. Every function is pure, vmappable and free of Python control flow on
+traced values; the memory per world is its images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+
+from mvt_jax.render import camera, flow, raycast, shading
+from mvt_jax.render import scene as sc
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    camera: str | int = 0
+    height: int = 64
+    width: int = 64
+    geom_groups: tuple[int, ...] = (0, 1, 2)  # MuJoCo's renderer shows groups 0-2 by default
+    shadows: bool = False  # hard shadows from lights with castshadow (one more cast per light)
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    flow_depth_tolerance: float = 0.01  # relative depth mismatch still "the same surface"
+
+
+class Frame(NamedTuple):
+    rgb: jax.Array  # [H, W, 3] float32 in [0, 1]
+    depth: jax.Array  # [H, W] float32, metres along the camera axis; background: scene.far
+    segmentation: jax.Array  # [H, W] int32 geom id, -1 for background
+
+
+class ScenePoses(NamedTuple):
+    """The pose fields the renderer reads; `mjx.Data` has them all, this is the minimal pytree."""
+
+    geom_xpos: jax.Array  # [ngeom, 3]
+    geom_xmat: jax.Array  # [ngeom, 3, 3]
+    cam_xpos: jax.Array  # [ncam, 3]
+    cam_xmat: jax.Array  # [ncam, 3, 3]
+    light_xpos: jax.Array  # [nlight, 3]
+    light_xdir: jax.Array  # [nlight, 3]
+
+
+def scene_poses(data) -> ScenePoses:
+    """ScenePoses from an `mjx.Data` or a C `mujoco.MjData` (whose matrices are flat rows of 9)."""
+    as_mat = lambda x: jnp.asarray(x, jnp.float32).reshape(-1, 3, 3)  # noqa: E731
+    as_vec = lambda x: jnp.asarray(x, jnp.float32).reshape(-1, 3)  # noqa: E731
+    return ScenePoses(
+        as_vec(data.geom_xpos),
+        as_mat(data.geom_xmat),
+        as_vec(data.cam_xpos),
+        as_mat(data.cam_xmat),
+        as_vec(data.light_xpos),
+        as_vec(data.light_xdir),
+    )
+
+
+class Renderer:
+    def __init__(self, model: mujoco.MjModel, config: RenderConfig = RenderConfig()):
+        if len(config.background) != 3:
+            raise ValueError(f"background must be an RGB triple, got {config.background!r}")
+        if not config.flow_depth_tolerance > 0:
+            raise ValueError("flow_depth_tolerance must be > 0")
+        self.config = config
+        self.scene = sc.build_scene(
+            model, config.camera, config.height, config.width, tuple(config.geom_groups)
+        )
+        self.rays = jnp.asarray(
+            camera.pixel_rays(self.scene.fovy, config.height, config.width), jnp.float32
+        )
+
+    def pose(self, data) -> flow.Pose:
+        cam = self.scene.camera_id
+        return flow.Pose(data.cam_xpos[cam], data.cam_xmat[cam], data.geom_xpos, data.geom_xmat)
+
+    def render(self, data) -> Frame:
+        """One world's images from its `mjx.Data` (anything with the pose fields)."""
+        scene, cfg = self.scene, self.config
+        pose = self.pose(data)
+        dirs = self.rays @ pose.cam_mat.T
+        xpos, xmat = pose.geom_xpos, pose.geom_xmat
+        t, geom = raycast.cast(scene.groups, pose.cam_pos, dirs, xpos, xmat, t_min=scene.near)
+        hit = t <= scene.far
+        geom = jnp.where(hit, geom, -1)
+        t = jnp.where(hit, t, 0.0)
+
+        rgb = self._colour(data, geom, pose.cam_pos + t[:, None] * dirs, dirs)
+        if scene.has_translucent:
+            # One layer of alpha blending: the nearest opaque surface shows through.
+            alpha = jnp.asarray(scene.rgba[:, 3])[jnp.maximum(geom, 0)]
+            t_back, g_back = raycast.cast(
+                scene.opaque_groups(), pose.cam_pos, dirs, xpos, xmat, t_min=scene.near
+            )
+            g_back = jnp.where(t_back <= scene.far, g_back, -1)
+            t_back = jnp.where(g_back >= 0, t_back, 0.0)
+            behind = self._colour(data, g_back, pose.cam_pos + t_back[:, None] * dirs, dirs)
+            rgb = jnp.where((alpha < 1.0)[:, None], alpha[:, None] * rgb + (1 - alpha[:, None]) * behind, rgb)
+
+        h, w = cfg.height, cfg.width
+        return Frame(
+            rgb=rgb.reshape(h, w, 3),
+            depth=jnp.where(hit, t, scene.far).reshape(h, w),
+            segmentation=geom.reshape(h, w).astype(jnp.int32),
+        )
+
+    def _colour(self, data, geom, point, dirs):
+        scene = self.scene
+        pose = self.pose(data)
+        normal = raycast.surface_normal(scene, geom, point, pose.geom_xpos, pose.geom_xmat)
+        # Face the viewer (the inside of a solid, seen from inside, is lit like its outside).
+        normal = jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
+        rgb = shading.shade(
+            scene,
+            geom,
+            point,
+            normal,
+            pose.cam_mat,
+            data.light_xpos,
+            data.light_xdir,
+            pose.geom_xpos,
+            pose.geom_xmat,
+            self.config.shadows,
+        )
+        return jnp.where((geom >= 0)[:, None], rgb, jnp.asarray(self.config.background, rgb.dtype))
+
+    def optical_flow(self, data0, data1, frame0: Frame, frame1: Frame):
+        """Exact flow [H, W, 2] (pixels, x right, y down) and visibility mask [H, W] from t to t+1."""
+        cfg = self.config
+        return flow.exact_flow(
+            self.rays,
+            self.scene.fovy,
+            cfg.height,
+            cfg.width,
+            frame0.depth,
+            frame0.segmentation,
+            frame1.depth,
+            self.pose(data0),
+            self.pose(data1),
+            cfg.flow_depth_tolerance,
+        )
