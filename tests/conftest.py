@@ -8,6 +8,9 @@ import os
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# MuJoCo's own renderer is the reference for ours; headless through EGL (Mesa llvmpipe on CPU).
+# mujoco reads this when imported, so it is set before anything imports it.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import chex  # noqa: E402
 import jax  # noqa: E402

@@ -1,4 +1,4 @@
-"""Pinhole cameras with MuJoCo's conventions: rays through pixel centres, and the inverse projection.
+"""Pinhole cameras with MuJoCo's conventions: rays through pixel centres, and back (projection).
 
 A MuJoCo camera looks down its local -z axis with +y up and +x to the right; `fovy` is the vertical
 field of view and the horizontal one follows from the image's aspect ratio, as in MuJoCo's OpenGL

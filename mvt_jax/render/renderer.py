@@ -104,7 +104,9 @@ class Renderer:
             g_back = jnp.where(t_back <= scene.far, g_back, -1)
             t_back = jnp.where(g_back >= 0, t_back, 0.0)
             behind = self._colour(data, g_back, pose.cam_pos + t_back[:, None] * dirs, dirs)
-            rgb = jnp.where((alpha < 1.0)[:, None], alpha[:, None] * rgb + (1 - alpha[:, None]) * behind, rgb)
+            rgb = jnp.where(
+                (alpha < 1.0)[:, None], alpha[:, None] * rgb + (1 - alpha[:, None]) * behind, rgb
+            )
 
         h, w = cfg.height, cfg.width
         return Frame(
@@ -134,7 +136,7 @@ class Renderer:
         return jnp.where((geom >= 0)[:, None], rgb, jnp.asarray(self.config.background, rgb.dtype))
 
     def optical_flow(self, data0, data1, frame0: Frame, frame1: Frame):
-        """Exact flow [H, W, 2] (pixels, x right, y down) and visibility mask [H, W] from t to t+1."""
+        """Exact flow [H, W, 2] (pixels, x right, y down) and visibility mask [H, W], t to t+1."""
         cfg = self.config
         return flow.exact_flow(
             self.rays,

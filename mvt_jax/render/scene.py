@@ -114,22 +114,27 @@ def _effective_colour(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
 def _mesh_planes(model: mujoco.MjModel, mesh: int) -> np.ndarray:
     """The face planes (unit normal, offset) of a convex mesh in its geom's frame -> [F, 4].
 
-    Uses MuJoCo's polygon faces (coplanar triangles already merged); fails for a non-convex mesh,
-    whose half-space intersection would be its hull, not the mesh MuJoCo draws.
+    MuJoCo's polygons are those of the mesh's convex hull; the mesh is convex when every one of its
+    own triangles lies on a hull face. A non-convex mesh is refused: its half-space intersection
+    would be the hull, not the mesh MuJoCo draws.
     """
     name = model.mesh(mesh).name or f"#{mesh}"
-    verts = model.mesh_vert[model.mesh_vertadr[mesh] : model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
+    vert0 = model.mesh_vertadr[mesh]
+    verts = model.mesh_vert[vert0 : vert0 + model.mesh_vertnum[mesh]].astype(np.float64)
     start, count = model.mesh_polyadr[mesh], model.mesh_polynum[mesh]
     if count == 0:
         raise ValueError(f"mesh {name!r} has no polygon data; the ray caster needs convex meshes")
     normals = model.mesh_polynormal[start : start + count].astype(np.float64)
     first_vert = model.mesh_polyvert[model.mesh_polyvertadr[start : start + count]]
     offsets = np.einsum("fk,fk->f", normals, verts[first_vert])
-    outside = verts @ normals.T - offsets[None, :]
-    if outside.max() > _CONVEX_TOLERANCE:
+    face0 = model.mesh_faceadr[mesh]
+    triangles = verts[model.mesh_face[face0 : face0 + model.mesh_facenum[mesh]]]  # [T, 3, 3]
+    off_plane = np.abs(np.einsum("tvk,fk->tfv", triangles, normals) - offsets[None, :, None])
+    on_hull = (off_plane.max(-1) < _CONVEX_TOLERANCE).any(-1)
+    if not on_hull.all():
         raise ValueError(
-            f"mesh {name!r} is not convex (a vertex lies {outside.max():.2e} m outside a face): "
-            "the ray caster draws convex meshes only; split it into convex parts"
+            f"mesh {name!r} is not convex ({int((~on_hull).sum())} of its triangles are inside its "
+            "hull): the ray caster draws convex meshes only; split it into convex parts"
         )
     planes = np.concatenate([normals, offsets[:, None]], axis=1)
     # Merge duplicates (triangulated faces MuJoCo did not merge) so F stays small.
@@ -176,7 +181,7 @@ def build_scene(
         raise ValueError(f"camera {camera!r} is orthographic; only pinhole cameras are supported")
     if np.any(model.cam_sensorsize[cam] > 0):
         raise ValueError(
-            f"camera {camera!r} defines sensorsize/focal intrinsics; only fovy cameras are supported"
+            f"camera {camera!r} sets sensorsize/focal intrinsics; only fovy cameras are supported"
         )
 
     rgba, emission = _effective_colour(model)

@@ -1,7 +1,8 @@
 """Lambert plus ambient shading from the model's lights and MuJoCo's headlight.
 
-Colour = rgb * (sum of ambient terms + sum over lights of diffuse * max(0, n . l) * spot * attenuation
-* visibility) + emission * rgb, clipped to [0, 1]. Spot lights use their cutoff cone and exponent,
+Colour = rgb * (sum of ambient terms + sum over lights of diffuse * max(0, n . l) * spot
+* attenuation * visibility) + emission * rgb, clipped to [0, 1]. Spot lights use their cutoff
+cone and exponent,
 point and spot lights their attenuation; directional lights shine along light_xdir. Specular
 highlights, textures, fog and reflections are not modelled: the images match MuJoCo's in geometry
 (depth, segmentation) and roughly in colour.
@@ -18,7 +19,7 @@ _SHADOW_OFFSET = 1e-4  # m along the normal, so a shadow ray does not hit its ow
 
 
 def light_directions(lights: sc.Lights, point, light_xpos, light_xdir):
-    """Unit vectors from surface points [..., 3] towards each light, and distances -> [..., L, *]."""
+    """Unit vectors from surface points [..., 3] towards each light and distances: [..., L, *]."""
     pos = light_xpos[lights.ids]  # [L, 3]
     xdir = light_xdir[lights.ids]
     to_light = pos - point[..., None, :]  # [..., L, 3]
@@ -49,8 +50,10 @@ def shade(
     emission = jnp.asarray(scene.emission)[g][..., None]
     # The headlight shines from the camera along its view axis (-z), so l = +z of the camera.
     head_l = cam_mat[:, 2]
-    light = jnp.asarray(lights.headlight_ambient) + jnp.asarray(lights.headlight_diffuse) * (
-        jnp.maximum(jnp.einsum("...k,k->...", normal, head_l), 0.0)[..., None]
+    light = (
+        jnp.asarray(lights.headlight_ambient)
+        + jnp.asarray(lights.headlight_diffuse)
+        * (jnp.maximum(jnp.einsum("...k,k->...", normal, head_l), 0.0)[..., None])
     )
     if lights.ids.size:
         towards, dist, xdir = light_directions(lights, point, light_xpos, light_xdir)
@@ -66,7 +69,9 @@ def shade(
         spot = jnp.where(jnp.asarray(lights.cutoff_cos) > -1.0, spot, 1.0)
         att = jnp.asarray(lights.attenuation)
         finite = jnp.where(jnp.isinf(dist), 0.0, dist)
-        attenuation = 1.0 / jnp.maximum(att[:, 0] + att[:, 1] * finite + att[:, 2] * finite**2, 1e-6)
+        attenuation = 1.0 / jnp.maximum(
+            att[:, 0] + att[:, 1] * finite + att[:, 2] * finite**2, 1e-6
+        )
         attenuation = jnp.where(jnp.asarray(lights.directional), 1.0, attenuation)
         visible = jnp.ones_like(lambert)
         if shadows and lights.castshadow.any():
