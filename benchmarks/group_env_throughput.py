@@ -16,27 +16,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+from timing import compile_timed, header, timed, write_json
 
 from envs.group_orientation import GroupConfig, GroupOrientation
-
-
-def _timed(compiled, *args, reps: int) -> float:
-    """Median wall time (s) of compiled(*args) over reps calls (after one warm-up call)."""
-    jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in range(reps):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def measure(env: GroupOrientation, worlds: int, steps: int, reps: int) -> dict:
@@ -57,10 +44,8 @@ def measure(env: GroupOrientation, worlds: int, steps: int, reps: int) -> dict:
         carry = (state, jnp.zeros(()))
         return jax.lax.scan(body, carry, jax.random.split(key, steps))[0]
 
-    start = time.perf_counter()
-    compiled = jax.jit(rollout).lower(state, jax.random.PRNGKey(1)).compile()
-    compile_s = time.perf_counter() - start
-    run_s = _timed(compiled, state, jax.random.PRNGKey(1), reps=reps)
+    compiled, compile_s = compile_timed(rollout, state, jax.random.PRNGKey(1))
+    run_s = timed(compiled, state, jax.random.PRNGKey(1), reps=reps)
 
     # The renderer alone, amortised over the same number of frames: each frame turns every robot
     # a little so that nothing is loop-invariant; the sum over all pixels keeps every pixel live.
@@ -73,10 +58,8 @@ def measure(env: GroupOrientation, worlds: int, steps: int, reps: int) -> dict:
 
         return jax.lax.scan(body, jnp.zeros(()), jnp.arange(steps, dtype=jnp.float32) * 0.01)[0]
 
-    start = time.perf_counter()
-    render = jax.jit(render_loop).lower(world).compile()
-    render_compile_s = time.perf_counter() - start
-    render_s = _timed(render, world, reps=reps)
+    render, render_compile_s = compile_timed(render_loop, world)
+    render_s = timed(render, world, reps=reps)
     return {
         "worlds": worlds,
         "steps": steps,
@@ -100,17 +83,8 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = dataclasses.replace(GroupConfig(), image_size=args.image_size, num_people=args.num_people)
     env = GroupOrientation(cfg)
-    device = jax.devices()[0]
-    header = {
-        "benchmark": "group_env_throughput",
-        "device": f"{device.platform}: {device.device_kind} x{jax.device_count()}",
-        "jax": jax.__version__,
-        "python": platform.python_version(),
-        "image_size": args.image_size,
-        "num_people": args.num_people,
-        "command": "python " + " ".join(sys.argv),
-    }
-    print(json.dumps(header))
+    head = header("group_env_throughput", image_size=args.image_size, num_people=args.num_people)
+    print(json.dumps(head))
     rows = []
     for worlds in args.worlds:
         row = measure(env, worlds, args.steps, args.reps)
@@ -122,9 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             f" | render alone {row['render_images_per_s']:>12,.0f} images/s",
             flush=True,
         )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({**header, "rows": rows}, indent=2))
+    write_json(args.json, head, rows)
     return 0
 
 

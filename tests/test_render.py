@@ -322,3 +322,20 @@ def test_clear_errors_for_bad_config(still_life):
         "</worldbody></mujoco>"
     )
     Renderer(hidden, RenderConfig(camera="c", height=16, width=16))
+
+
+def test_lights_follow_their_bodies():
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body name="arm" pos="0.3 0.1 1" euler="20 40 10">'
+        '<light name="lamp" pos="0.1 0.2 0.3" dir="0 1 -1"/><geom size="0.1"/></body>'
+        "</worldbody></mujoco>"
+    )
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    from mvt_jax.render.scene import _lights
+    from mvt_jax.render.shading import light_poses
+
+    poses = scene_poses(data)
+    pos, xdir = light_poses(_lights(model), poses.xpos, poses.xmat)
+    np.testing.assert_allclose(pos, data.light_xpos, atol=1e-6)
+    np.testing.assert_allclose(xdir, data.light_xdir, atol=1e-6)

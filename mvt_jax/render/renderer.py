@@ -47,21 +47,27 @@ class ScenePoses(NamedTuple):
     geom_xmat: jax.Array  # [ngeom, 3, 3]
     cam_xpos: jax.Array  # [ncam, 3]
     cam_xmat: jax.Array  # [ncam, 3, 3]
-    light_xpos: jax.Array  # [nlight, 3]
-    light_xdir: jax.Array  # [nlight, 3]
+    xpos: jax.Array  # [nbody, 3] body poses: lights are fixed to bodies
+    xmat: jax.Array  # [nbody, 3, 3]
 
 
 def scene_poses(data) -> ScenePoses:
-    """ScenePoses from an `mjx.Data` or a C `mujoco.MjData` (whose matrices are flat rows of 9)."""
-    as_mat = lambda x: jnp.asarray(x, jnp.float32).reshape(-1, 3, 3)  # noqa: E731
-    as_vec = lambda x: jnp.asarray(x, jnp.float32).reshape(-1, 3)  # noqa: E731
+    """ScenePoses of an `mjx.Data` (batched or not) or a C `mujoco.MjData` (flat 9-value mats)."""
+
+    def as_mat(x):
+        x = jnp.asarray(x, jnp.float32)
+        return x.reshape(x.shape[:-1] + (3, 3)) if x.shape[-1] == 9 else x
+
+    def as_vec(x):
+        return jnp.asarray(x, jnp.float32)
+
     return ScenePoses(
         as_vec(data.geom_xpos),
         as_mat(data.geom_xmat),
         as_vec(data.cam_xpos),
         as_mat(data.cam_xmat),
-        as_vec(data.light_xpos),
-        as_vec(data.light_xdir),
+        as_vec(data.xpos),
+        as_mat(data.xmat),
     )
 
 
@@ -127,8 +133,8 @@ class Renderer:
             point,
             normal,
             pose.cam_mat,
-            data.light_xpos,
-            data.light_xdir,
+            data.xpos,
+            data.xmat,
             pose.geom_xpos,
             pose.geom_xmat,
             self.config.shadows,

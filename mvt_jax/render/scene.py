@@ -3,7 +3,8 @@
 Everything that does not move (geom types, sizes, colours, mesh face planes, camera intrinsics,
 light parameters) is read from the `mujoco.MjModel` here, before anything is traced, so bad input
 fails with a clear message and the jitted renderer closes over constants. Poses (geom_xpos,
-geom_xmat, cam_xpos, cam_xmat, light_xpos, light_xdir) come from `mjx.Data` at render time.
+geom_xmat, cam_xpos, cam_xmat, and the body poses xpos, xmat that carry lights) come from `mjx.Data`
+at render time.
 
 Which geoms are drawn follows MuJoCo's renderer: geoms in the enabled groups (MuJoCo's default
 shows groups 0, 1 and 2) whose colour is not fully transparent (material rgba when the geom has a
@@ -45,7 +46,10 @@ class TypeGroup:
 class Lights:
     """Active model lights (static parameters) plus MuJoCo's headlight."""
 
-    ids: np.ndarray  # [L] light ids into data.light_xpos / light_xdir
+    ids: np.ndarray  # [L] light ids in the model
+    body: np.ndarray  # [L] body each light is fixed to (mjx.Data has no light poses)
+    local_pos: np.ndarray  # [L, 3] position in that body's frame
+    local_dir: np.ndarray  # [L, 3] direction in that body's frame
     directional: np.ndarray  # [L] bool
     ambient: np.ndarray  # [L, 3]
     diffuse: np.ndarray  # [L, 3]
@@ -143,6 +147,16 @@ def _mesh_planes(model: mujoco.MjModel, mesh: int) -> np.ndarray:
 
 def _lights(model: mujoco.MjModel) -> Lights:
     ids = np.nonzero(model.light_active)[0]
+    moving = [i for i in ids if model.light_bodyid[i] != 0]
+    tracking = [
+        model.light(i).name or f"#{i}"
+        for i in moving
+        if model.light_mode[i] != int(mujoco.mjtCamLight.mjCAMLIGHT_FIXED)
+    ]
+    if tracking:
+        raise ValueError(
+            f"lights {tracking} track or target a body; only fixed lights are supported"
+        )
     directional = model.light_type[ids] == int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
     spot = model.light_type[ids] == int(mujoco.mjtLightType.mjLIGHT_SPOT)
     cutoff = np.where(spot, np.cos(np.radians(model.light_cutoff[ids])), -1.0)
@@ -150,6 +164,9 @@ def _lights(model: mujoco.MjModel) -> Lights:
     on = float(head.active)
     return Lights(
         ids=ids.astype(np.int32),
+        body=model.light_bodyid[ids].astype(np.int32),
+        local_pos=model.light_pos[ids].astype(np.float32),
+        local_dir=model.light_dir[ids].astype(np.float32),
         directional=directional,
         ambient=model.light_ambient[ids].astype(np.float32),
         diffuse=model.light_diffuse[ids].astype(np.float32),

@@ -1,9 +1,8 @@
 """Lambert plus ambient shading from the model's lights and MuJoCo's headlight.
 
-Colour = rgb * (sum of ambient terms + sum over lights of diffuse * max(0, n . l) * spot
-* attenuation * visibility) + emission * rgb, clipped to [0, 1]. Spot lights use their cutoff
-cone and exponent,
-point and spot lights their attenuation; directional lights shine along light_xdir. Specular
+Colour = rgb * (ambient + sum over lights of diffuse * max(0, n . l) * spot * attenuation
+* visibility) + emission * rgb, clipped to [0, 1]. Spot lights use their cutoff cone and exponent,
+point and spot lights their attenuation; directional lights shine along their direction. Specular
 highlights, textures, fog and reflections are not modelled: the images match MuJoCo's in geometry
 (depth, segmentation) and roughly in colour.
 """
@@ -18,10 +17,16 @@ from mvt_jax.render import scene as sc
 _SHADOW_OFFSET = 1e-4  # m along the normal, so a shadow ray does not hit its own surface
 
 
-def light_directions(lights: sc.Lights, point, light_xpos, light_xdir):
+def light_poses(lights: sc.Lights, xpos, xmat):
+    """World positions and directions [L, 3] of the lights, from the poses of their bodies."""
+    body = jnp.asarray(lights.body)
+    pos = xpos[body] + jnp.einsum("lkj,lj->lk", xmat[body], jnp.asarray(lights.local_pos))
+    xdir = jnp.einsum("lkj,lj->lk", xmat[body], jnp.asarray(lights.local_dir))
+    return pos, xdir
+
+
+def light_directions(lights: sc.Lights, point, pos, xdir):
     """Unit vectors from surface points [..., 3] towards each light and distances: [..., L, *]."""
-    pos = light_xpos[lights.ids]  # [L, 3]
-    xdir = light_xdir[lights.ids]
     to_light = pos - point[..., None, :]  # [..., L, 3]
     dist = jnp.linalg.norm(to_light, axis=-1)
     towards = to_light / jnp.maximum(dist, 1e-9)[..., None]
@@ -37,8 +42,8 @@ def shade(
     point,
     normal,
     cam_mat,
-    light_xpos,
-    light_xdir,
+    body_xpos,
+    body_xmat,
     xpos,
     xmat,
     shadows: bool,
@@ -56,7 +61,8 @@ def shade(
         * (jnp.maximum(jnp.einsum("...k,k->...", normal, head_l), 0.0)[..., None])
     )
     if lights.ids.size:
-        towards, dist, xdir = light_directions(lights, point, light_xpos, light_xdir)
+        pos, xdir = light_poses(lights, body_xpos, body_xmat)
+        towards, dist, xdir = light_directions(lights, point, pos, xdir)
         lambert = jnp.maximum(jnp.einsum("...k,...lk->...l", normal, towards), 0.0)
         # Spot cone: angle between the light's axis and the direction to the point.
         axis = xdir / jnp.linalg.norm(xdir, axis=-1, keepdims=True)

@@ -1,0 +1,193 @@
+"""Ray-cast renderer throughput: RGB + depth + segmentation images/s against its peers.
+
+  python benchmarks/render_throughput.py                                   # GPU sizes
+  python benchmarks/render_throughput.py --worlds 8 --sizes 32 --frames 2  # CPU-sized check
+
+Scene: the 16-geom still-life of envs/primitives.py (every primitive type, two free bodies whose
+poses differ per world), seen by its "side" camera. For each (image size, number of worlds), one
+jitted program renders `--frames` frames of every world in a lax.scan (each frame nudges every
+pose so nothing is loop-invariant, and a sum over every output keeps each pixel live). Compile
+time (lower + compile) and run time are reported apart; run time is the median of `--reps` calls.
+
+Peers, in the same run:
+- vmapped `mjx.ray` producing depth alone (one ray per pixel, vmapped over pixels and worlds),
+  timed the same way. It skips the two cylinders (mjx.ray ignores cylinders), so it does a little
+  less work than ours.
+- MuJoCo's own OpenGL renderer (`mujoco.Renderer`, one context, this machine's MUJOCO_GL; no
+  shadows, no multisampling) drawing RGB, depth and segmentation of one world, 3 passes per image.
+Ours draws without shadows here (RenderConfig.shadows=False, the default).
+A peer that cannot run says why in the output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+from mujoco import mjx  # noqa: E402
+from timing import compile_timed, header, timed, write_json  # noqa: E402
+
+from envs.primitives import FREE_BODIES, primitives_xml  # noqa: E402
+from mvt_jax.render import RenderConfig, Renderer  # noqa: E402
+from mvt_jax.render.camera import pixel_rays  # noqa: E402
+from mvt_jax.render.renderer import scene_poses  # noqa: E402
+
+CAMERA = "side"
+
+
+def batched_data(model: mujoco.MjModel, worlds: int) -> mjx.Data:
+    """Poses of `worlds` still-lifes whose free bodies sit at random offsets and orientations."""
+    mx = mjx.put_model(model)
+    base = jnp.asarray(model.qpos0)
+
+    def one(key):
+        k_pos, k_rot = jax.random.split(key)
+        qpos = base
+        for b, body in enumerate(FREE_BODIES):
+            adr = int(model.jnt_qposadr[model.body(body).jntadr[0]])
+            shift = jax.random.uniform(
+                jax.random.fold_in(k_pos, b), (3,), minval=-0.05, maxval=0.05
+            )
+            quat = jax.random.normal(jax.random.fold_in(k_rot, b), (4,))
+            qpos = (
+                qpos.at[adr : adr + 3]
+                .add(shift)
+                .at[adr + 3 : adr + 7]
+                .set(quat / jnp.linalg.norm(quat))
+            )
+        data = mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=qpos))
+        return mjx.camlight(mx, data)
+
+    return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), worlds))
+
+
+def _nudged(data, i):
+    return data.replace(geom_xpos=data.geom_xpos + i * 1e-4, cam_xpos=data.cam_xpos + i * 1e-4)
+
+
+def ours(renderer: Renderer, data, frames: int):
+    def loop(data):
+        def body(total, i):
+            f = jax.vmap(renderer.render)(scene_poses(_nudged(data, i)))
+            live = jnp.sum(f.rgb) + jnp.sum(f.depth) + jnp.sum(f.segmentation).astype(jnp.float32)
+            return total + live, None
+
+        return jax.lax.scan(body, jnp.zeros(()), jnp.arange(frames, dtype=jnp.float32))[0]
+
+    return loop
+
+
+def mjx_ray_depth(model: mujoco.MjModel, size: int, frames: int):
+    mx = mjx.put_model(model)
+    cam = model.camera(CAMERA).id
+    rays = jnp.asarray(pixel_rays(float(model.cam_fovy[cam]), size, size), jnp.float32)
+
+    def depth(data):
+        dirs = rays @ data.cam_xmat[cam].T
+        dist, _ = jax.vmap(lambda v: mjx.ray(mx, data, data.cam_xpos[cam], v))(dirs)
+        return dist
+
+    def loop(data):
+        def body(total, i):
+            return total + jnp.sum(jax.vmap(depth)(_nudged(data, i))), None
+
+        return jax.lax.scan(body, jnp.zeros(()), jnp.arange(frames, dtype=jnp.float32))[0]
+
+    return loop
+
+
+def opengl_images_per_s(model: mujoco.MjModel, size: int, frames: int) -> dict:
+    try:
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        model.vis.quality.offsamples = 0  # no multisampling: MuJoCo's fastest setting
+        gl = mujoco.Renderer(model, size, size)
+        option = mujoco.MjvOption()
+        option.sitegroup[:] = 0
+
+        def draw():
+            gl.update_scene(data, camera=CAMERA, scene_option=option)
+            gl.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0  # ours draws no shadows here either
+            gl.render()
+            gl.enable_depth_rendering()
+            gl.render()
+            gl.disable_depth_rendering()
+            gl.enable_segmentation_rendering()
+            gl.render()
+            gl.disable_segmentation_rendering()
+
+        draw()
+        start = time.perf_counter()
+        for _ in range(frames):
+            data.qpos[0] += 1e-4
+            mujoco.mj_kinematics(model, data)
+            draw()
+        elapsed = time.perf_counter() - start
+        gl.close()
+        return {"opengl_images_per_s": frames / elapsed, "opengl_backend": os.environ["MUJOCO_GL"]}
+    except Exception as exc:  # noqa: BLE001 - a peer that cannot run says why
+        return {"opengl_error": f"{type(exc).__name__}: {exc}"}
+
+
+def _measure(make_loop, data, reps):
+    try:
+        compiled, compile_s = compile_timed(make_loop, data)
+        return compile_s, timed(compiled, data, reps=reps), None
+    except Exception as exc:  # noqa: BLE001 - out of memory at the largest sizes, say so
+        return None, None, f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--worlds", type=int, nargs="+", default=[1024, 4096, 16384])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[64, 128])
+    parser.add_argument("--frames", type=int, default=10, help="frames per timed call")
+    parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--opengl-frames", type=int, default=200)
+    parser.add_argument("--no-mjx-ray", action="store_true", help="skip the mjx.ray peer")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+
+    # MuJoCo's default tessellation (28 slices) for its renderer; ours draws exact surfaces anyway.
+    model = mujoco.MjModel.from_xml_string(primitives_xml(numslices=28))
+    visible = int(sum(g.geom_ids.size for g in Renderer(model).scene.groups))
+    head = header("render_throughput", scene="envs/primitives.py", visible_geoms=visible)
+    print(json.dumps(head), flush=True)
+    rows = []
+    for size in args.sizes:
+        renderer = Renderer(model, RenderConfig(camera=CAMERA, height=size, width=size))
+        gl = opengl_images_per_s(model, size, args.opengl_frames)
+        for worlds in args.worlds:
+            data = batched_data(model, worlds)
+            row = {"size": size, "worlds": worlds, "frames": args.frames, **gl}
+            c, r, err = _measure(ours(renderer, data, args.frames), data, args.reps)
+            row.update(compile_s=c, run_s=r, error=err)
+            if r:
+                row["images_per_s"] = worlds * args.frames / r
+            if not args.no_mjx_ray:
+                c, r, err = _measure(mjx_ray_depth(model, size, args.frames), data, args.reps)
+                row.update(mjx_ray_compile_s=c, mjx_ray_run_s=r, mjx_ray_error=err)
+                if r:
+                    row["mjx_ray_depth_images_per_s"] = worlds * args.frames / r
+                    if row.get("images_per_s"):
+                        row["ratio_to_mjx_ray"] = (
+                            row["images_per_s"] / row["mjx_ray_depth_images_per_s"]
+                        )
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            del data
+    write_json(args.json, head, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,48 @@
+"""Shared timing helpers for the benchmark scripts: compile and run time apart, medians, headers."""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+
+def compile_timed(fn, *args):
+    """(compiled fn, seconds spent in lower + compile)."""
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - start
+
+
+def timed(compiled, *args, reps: int) -> float:
+    """Median wall time (s) of compiled(*args) over reps calls (after one warm-up call)."""
+    jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def header(benchmark: str, **fields) -> dict:
+    device = jax.devices()[0]
+    return {
+        "benchmark": benchmark,
+        "device": f"{device.platform}: {device.device_kind} x{jax.device_count()}",
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "command": "python " + " ".join(sys.argv),
+        **fields,
+    }
+
+
+def write_json(path: Path | None, head: dict, rows: list[dict]) -> None:
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({**head, "rows": rows}, indent=2))
