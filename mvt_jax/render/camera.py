@@ -47,7 +47,9 @@ def project(
     """
     tan_half = math.tan(math.radians(fovy_deg) / 2.0)
     aspect = width / height
-    local = (points - cam_pos) @ cam_mat  # cam_mat's columns are the camera axes in world frame
+    # R^T (x - p), written elementwise (under vmap a matmul here becomes many tiny ones).
+    rel = points - cam_pos
+    local = jnp.sum(cam_mat * rel[..., :, None], axis=-2)
     depth = -local[..., 2]
     safe = jnp.where(jnp.abs(depth) < 1e-9, 1e-9, depth)
     x = local[..., 0] / safe / (tan_half * aspect)

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from mvt_jax.render import camera
+from mvt_jax.render.raycast import rotate, unrotate
 
 
 class Pose(NamedTuple):
@@ -45,10 +46,10 @@ def exact_flow(
     """
     seen = segmentation0.reshape(-1) >= 0
     g = jnp.maximum(segmentation0.reshape(-1), 0)
-    world_dirs = rays @ pose0.cam_mat.T
+    world_dirs = rotate(pose0.cam_mat, rays)
     point0 = pose0.cam_pos + depth0.reshape(-1, 1) * world_dirs
-    local = jnp.einsum("nk,nkj->nj", point0 - pose0.geom_xpos[g], pose0.geom_xmat[g])
-    point1 = jnp.einsum("nkj,nj->nk", pose1.geom_xmat[g], local) + pose1.geom_xpos[g]
+    local = unrotate(pose0.geom_xmat[g], point0 - pose0.geom_xpos[g])
+    point1 = rotate(pose1.geom_xmat[g], local) + pose1.geom_xpos[g]
     col, row, proj_depth = camera.project(point1, pose1.cam_pos, pose1.cam_mat, fovy, height, width)
 
     pix_row, pix_col = jnp.divmod(jnp.arange(height * width), width)

@@ -1,14 +1,19 @@
 """Analytic ray casting against MuJoCo primitives, for many rays and all geoms at once.
 
-Each geom type has one intersection function working on broadcast arrays in the geom's frame:
-ray origins `o` [..., n, 3] and directions `d` [..., n, 3] (n geoms of that type), sizes [n, 3];
-it returns the smallest t >= 0 with o + t d on the surface, or +inf. Directions need not be unit
-(the renderer uses camera rays with z = -1 so that t is depth). A ray starting inside a solid
-returns its exit point, as C `mj_ray` does.
+Each geom type has one intersection function working in the geom's frame on vectors stored as
+three separate component arrays (x, y, z), each [..., n] for n geoms of that type, with sizes
+[n]-columns; it returns the smallest t >= 0 with o + t d on the surface, or +inf. Directions need
+not be unit (the renderer uses camera rays with z = -1 so that t is depth). A ray starting inside a
+solid returns its exit point, as C `mj_ray` does.
+
+Why components and not [..., 3] arrays with einsum: on a GPU, XLA lowers einsums to matrix
+multiplies and writes their [worlds, rays, geoms] results to memory, which made the first version
+memory-bound (130k images/s on an H200). Written as elementwise arithmetic followed by one
+min-reduction over geoms, every ray's tests fuse into one kernel and stay in registers.
 
 `cast` runs every type group of a scene (types are static, so there is no per-geom branching),
-takes the nearest hit and reports it with its geom id; `surface_normal` recomputes the normal only
-for the winning geom of each ray.
+keeps the nearest hit and its geom id; `surface_normal` recomputes the normal only for the winning
+geom of each ray.
 """
 
 from __future__ import annotations
@@ -23,6 +28,25 @@ _EPS = 1e-9
 INF = jnp.inf
 
 
+def rotate(mat, v):
+    """R v for matrices [..., 3, 3] and vectors [..., 3] (elementwise: no tiny batched matmuls)."""
+    return jnp.sum(mat * v[..., None, :], axis=-1)
+
+
+def unrotate(mat, v):
+    """R^T v for matrices [..., 3, 3] and vectors [..., 3]."""
+    return jnp.sum(mat * v[..., :, None], axis=-2)
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _axpy(t, d, o):
+    """o + t d, componentwise."""
+    return tuple(oi + t * di for oi, di in zip(o, d, strict=True))
+
+
 def _nearest_nonnegative(*ts):
     out = INF
     for t in ts:
@@ -35,87 +59,69 @@ def _safe_div(num, den):
     return num / den
 
 
-def hit_plane(o, d, size):
-    t = _safe_div(-o[..., 2], d[..., 2])
-    px = o[..., 0] + t * d[..., 0]
-    py = o[..., 1] + t * d[..., 1]
-    inside = ((size[:, 0] <= 0) | (jnp.abs(px) <= size[:, 0])) & (
-        (size[:, 1] <= 0) | (jnp.abs(py) <= size[:, 1])
-    )
-    # Only the front face, as MuJoCo draws and ray-casts planes.
-    valid = (d[..., 2] < -_EPS) & (t >= 0.0) & inside
-    return jnp.where(valid, t, INF)
-
-
 def _quadric(o, d, scale, radius_sq):
     """Both roots (t0 <= t1, +inf if none) of sum_k scale_k (o_k + t d_k)^2 = radius_sq.
 
     Solved about the ray's closest approach tc rather than with b^2 - ac: in float32 the
     textbook discriminant cancels catastrophically (errors of 1e-5 m at 1 m), this form does not.
     """
-    a = jnp.sum(scale * d * d, axis=-1)
+    sd = tuple(s * di for s, di in zip(scale, d, strict=True))
+    a = _dot(sd, d)
     safe_a = jnp.maximum(a, _EPS)
-    tc = -jnp.sum(scale * d * o, axis=-1) / safe_a
-    q = o + tc[..., None] * d
-    half_sq = (radius_sq - jnp.sum(scale * q * q, axis=-1)) / safe_a
+    tc = -_dot(sd, o) / safe_a
+    q = _axpy(tc, d, o)
+    half_sq = (radius_sq - _dot(tuple(s * qi for s, qi in zip(scale, q, strict=True)), q)) / safe_a
     real = (half_sq >= 0.0) & (a > _EPS)
     half = jnp.sqrt(jnp.maximum(half_sq, 0.0))
     return jnp.where(real, tc - half, INF), jnp.where(real, tc + half, INF)
 
 
+def hit_plane(o, d, size):
+    t = _safe_div(-o[2], d[2])
+    px, py, _ = _axpy(t, d, o)
+    inside = ((size[0] <= 0) | (jnp.abs(px) <= size[0])) & (
+        (size[1] <= 0) | (jnp.abs(py) <= size[1])
+    )
+    # Only the front face, as MuJoCo draws and ray-casts planes.
+    valid = (d[2] < -_EPS) & (t >= 0.0) & inside
+    return jnp.where(valid, t, INF)
+
+
 def hit_sphere(o, d, size):
-    t0, t1 = _quadric(o, d, 1.0, size[:, 0] ** 2)
-    return _nearest_nonnegative(t0, t1)
+    return _nearest_nonnegative(*_quadric(o, d, (1.0, 1.0, 1.0), size[0] ** 2))
 
 
 def hit_ellipsoid(o, d, size):
-    t0, t1 = _quadric(o, d, 1.0 / size**2, 1.0)
-    return _nearest_nonnegative(t0, t1)
+    return _nearest_nonnegative(*_quadric(o, d, tuple(1.0 / s**2 for s in size), 1.0))
 
 
-_XY = np.array([1.0, 1.0, 0.0], np.float32)
+def _within_height(o, d, half, t):
+    return jnp.where(jnp.abs(o[2] + t * d[2]) <= half, t, INF)
 
 
 def hit_capsule(o, d, size):
-    radius, half = size[:, 0], size[:, 1]
-    t0, t1 = _quadric(o, d, _XY, radius**2)
-    on_side = lambda t: jnp.where(jnp.abs(o[..., 2] + t * d[..., 2]) <= half, t, INF)  # noqa: E731
-    ts = [on_side(t0), on_side(t1)]
+    radius, half = size[0], size[1]
+    t0, t1 = _quadric(o, d, (1.0, 1.0, 0.0), radius**2)
+    ts = [_within_height(o, d, half, t0), _within_height(o, d, half, t1)]
     for sign in (1.0, -1.0):
-        centre = jnp.stack([jnp.zeros_like(half), jnp.zeros_like(half), sign * half], axis=-1)
-        c0, c1 = _quadric(o - centre, d, 1.0, radius**2)
-        for t in (c0, c1):
-            z = o[..., 2] + t * d[..., 2]
-            ts.append(jnp.where(sign * z >= half, t, INF))
+        shifted = (o[0], o[1], o[2] - sign * half)
+        for t in _quadric(shifted, d, (1.0, 1.0, 1.0), radius**2):
+            ts.append(jnp.where(sign * (o[2] + t * d[2]) >= half, t, INF))
     return _nearest_nonnegative(*ts)
 
 
 def hit_cylinder(o, d, size):
-    radius, half = size[:, 0], size[:, 1]
-    t0, t1 = _quadric(o, d, _XY, radius**2)
-    on_side = lambda t: jnp.where(jnp.abs(o[..., 2] + t * d[..., 2]) <= half, t, INF)  # noqa: E731
-    ts = [on_side(t0), on_side(t1)]
+    radius, half = size[0], size[1]
+    t0, t1 = _quadric(o, d, (1.0, 1.0, 0.0), radius**2)
+    ts = [_within_height(o, d, half, t0), _within_height(o, d, half, t1)]
     for sign in (1.0, -1.0):
-        t = _safe_div(sign * half - o[..., 2], d[..., 2])
-        x = o[..., 0] + t * d[..., 0]
-        y = o[..., 1] + t * d[..., 1]
+        t = _safe_div(sign * half - o[2], d[2])
+        x, y, _ = _axpy(t, d, o)
         ts.append(jnp.where(x * x + y * y <= radius**2, t, INF))
     return _nearest_nonnegative(*ts)
 
 
-def _slabs(o, d, normals, offsets):
-    """Convex polytope {x : normals . x <= offsets}: entry and exit t of each ray."""
-    den = jnp.einsum("...k,...fk->...f", d, normals)
-    num = offsets - jnp.einsum("...k,...fk->...f", o, normals)
-    parallel = jnp.abs(den) < _EPS
-    t = num / jnp.where(parallel, 1.0, den)
-    enter = jnp.max(jnp.where(den < -_EPS, t, -INF), axis=-1)
-    leave = jnp.min(jnp.where(den > _EPS, t, INF), axis=-1)
-    outside_parallel = jnp.any(parallel & (num < 0.0), axis=-1)
-    return enter, leave, outside_parallel
-
-
-def _polytope_hit(enter, leave, outside_parallel):
+def _polytope_hit(enter, leave, outside_parallel=None):
     hit = leave >= jnp.maximum(enter, 0.0)
     if outside_parallel is not None:
         hit &= ~outside_parallel
@@ -124,36 +130,57 @@ def _polytope_hit(enter, leave, outside_parallel):
 
 def hit_box(o, d, size):
     # The box as the polytope |x_k| <= size_k, written directly (cheaper than six planes).
-    inv = _safe_div(1.0, d)
-    ta = (-size - o) * inv
-    tb = (size - o) * inv
-    enter = jnp.max(jnp.minimum(ta, tb), axis=-1)
-    leave = jnp.min(jnp.maximum(ta, tb), axis=-1)
-    return _polytope_hit(enter, leave, None)
+    enter, leave = -INF, INF
+    for ok, dk, sk in zip(o, d, size, strict=True):
+        inv = _safe_div(1.0, dk)
+        ta, tb = (-sk - ok) * inv, (sk - ok) * inv
+        enter = jnp.maximum(enter, jnp.minimum(ta, tb))
+        leave = jnp.minimum(leave, jnp.maximum(ta, tb))
+    return _polytope_hit(enter, leave)
 
 
 def hit_mesh(o, d, planes):
-    return _polytope_hit(*_slabs(o, d, planes[..., :3], planes[..., 3]))
+    """Convex polytope {x : n_f . x <= c_f}; planes [n, F, 4]. Faces are few: unrolled."""
+    enter, leave, outside = -INF, INF, False
+    for f in range(planes.shape[1]):
+        normal = tuple(planes[:, f, k] for k in range(3))
+        den = _dot(d, normal)
+        num = planes[:, f, 3] - _dot(o, normal)
+        parallel = jnp.abs(den) < _EPS
+        t = num / jnp.where(parallel, 1.0, den)
+        enter = jnp.maximum(enter, jnp.where(den < -_EPS, t, -INF))
+        leave = jnp.minimum(leave, jnp.where(den > _EPS, t, INF))
+        outside = outside | (parallel & (num < 0.0))
+    return _polytope_hit(enter, leave, outside)
+
+
+_HIT = {
+    sc.PLANE: hit_plane,
+    sc.SPHERE: hit_sphere,
+    sc.CAPSULE: hit_capsule,
+    sc.ELLIPSOID: hit_ellipsoid,
+    sc.CYLINDER: hit_cylinder,
+    sc.BOX: hit_box,
+}
+
+
+def _to_geom_frames(ids, origin, direction, xpos, xmat):
+    """Ray origins and directions in each geom's frame, R^T (x - p): components [..., n]."""
+    pos, mat = xpos[ids], xmat[ids]  # [n, 3], [n, 3, 3]
+    rel = tuple(origin[..., k : k + 1] - pos[:, k] for k in range(3))
+    dirs = tuple(direction[..., k : k + 1] for k in range(3))
+    o = tuple(sum(rel[k] * mat[:, k, j] for k in range(3)) for j in range(3))
+    d = tuple(sum(dirs[k] * mat[:, k, j] for k in range(3)) for j in range(3))
+    return o, d
 
 
 def _group_hits(group: sc.TypeGroup, origin, direction, xpos, xmat):
     """t [..., n] for the group's geoms. origin, direction: [..., 3]; xpos [ngeom, 3]."""
-    ids = group.geom_ids
-    pos, mat = xpos[ids], xmat[ids]  # [n, 3], [n, 3, 3]
-    # Into each geom's frame: R^T (x - p). Rows of x @ R are R^T x.
-    o = jnp.einsum("...k,nkj->...nj", origin, mat) - jnp.einsum("nk,nkj->nj", pos, mat)
-    d = jnp.einsum("...k,nkj->...nj", direction, mat)
+    o, d = _to_geom_frames(group.geom_ids, origin, direction, xpos, xmat)
     if group.geom_type == sc.MESH:
-        return hit_mesh(o, d, jnp.asarray(group.planes))
-    fn = {
-        sc.PLANE: hit_plane,
-        sc.SPHERE: hit_sphere,
-        sc.CAPSULE: hit_capsule,
-        sc.ELLIPSOID: hit_ellipsoid,
-        sc.CYLINDER: hit_cylinder,
-        sc.BOX: hit_box,
-    }[group.geom_type]
-    return fn(o, d, jnp.asarray(group.size))
+        return hit_mesh(o, d, group.planes)
+    size = tuple(jnp.asarray(group.size[:, k]) for k in range(3))
+    return _HIT[group.geom_type](o, d, size)
 
 
 def cast(groups, origin, direction, xpos, xmat, t_min: float = 0.0):
@@ -161,26 +188,28 @@ def cast(groups, origin, direction, xpos, xmat, t_min: float = 0.0):
 
     origin: [3] or [..., 3]; direction: [..., 3]. Returns (t [...], geom id [...], -1 and +inf for
     a miss). Hits with t < t_min are ignored (the camera's near plane, or a shadow ray's offset).
+    Each group is reduced over its own geoms, then groups are merged elementwise, so no
+    [..., all geoms] array is ever built.
     """
     origin = jnp.broadcast_to(origin, direction.shape)
-    if not groups:
-        shape = direction.shape[:-1]
-        return jnp.full(shape, INF), jnp.full(shape, -1, jnp.int32)
-    ts = [_group_hits(g, origin, direction, xpos, xmat) for g in groups]
-    t_all = jnp.concatenate(ts, axis=-1)
-    t_all = jnp.where(t_all >= t_min, t_all, INF)
-    ids = jnp.asarray(np.concatenate([g.geom_ids for g in groups]))
-    best = jnp.argmin(t_all, axis=-1)
-    t = jnp.take_along_axis(t_all, best[..., None], axis=-1)[..., 0]
-    geom = jnp.where(jnp.isinf(t), -1, ids[best])
-    return t, geom
+    best_t = jnp.full(direction.shape[:-1], INF)
+    best_id = jnp.full(direction.shape[:-1], -1, jnp.int32)
+    for group in groups:
+        t = _group_hits(group, origin, direction, xpos, xmat)
+        t = jnp.where(t >= t_min, t, INF)
+        t_near = jnp.min(t, axis=-1)
+        id_near = jnp.asarray(group.geom_ids)[jnp.argmin(t, axis=-1)]
+        closer = t_near < best_t
+        best_t = jnp.where(closer, t_near, best_t)
+        best_id = jnp.where(closer, id_near, best_id)
+    return best_t, best_id
 
 
 def surface_normal(scene: sc.Scene, geom, point, xpos, xmat):
     """Unit world-frame normals at world points on geoms `geom` [...] (any id for a miss)."""
     g = jnp.maximum(geom, 0)
     mat = xmat[g]  # [..., 3, 3]
-    x = jnp.einsum("...k,...kj->...j", point - xpos[g], mat)  # geom frame
+    x = unrotate(mat, point - xpos[g])  # geom frame
     size = jnp.asarray(_full_sizes(scene))[g]
     gtype = jnp.asarray(scene.geom_type)[g]
     zero = jnp.zeros_like(x[..., 0])
@@ -206,12 +235,12 @@ def surface_normal(scene: sc.Scene, geom, point, xpos, xmat):
     if mesh_table is not None:
         slot_of_geom, planes = mesh_table
         p = jnp.asarray(planes)[jnp.asarray(slot_of_geom)[g]]  # [..., F, 4]
-        face = jnp.argmax(jnp.einsum("...k,...fk->...f", x, p[..., :3]) - p[..., 3], axis=-1)
+        face = jnp.argmax(jnp.sum(x[..., None, :] * p[..., :3], -1) - p[..., 3], axis=-1)
         cases[sc.MESH] = jnp.take_along_axis(p[..., :3], face[..., None, None], axis=-2)[..., 0, :]
     local = ez
     for geom_type, n in cases.items():
         local = jnp.where((gtype == geom_type)[..., None], n, local)
-    world = jnp.einsum("...kj,...j->...k", mat, local)
+    world = rotate(mat, local)
     return world / jnp.maximum(jnp.linalg.norm(world, axis=-1, keepdims=True), _EPS)
 
 

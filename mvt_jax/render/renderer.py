@@ -93,7 +93,7 @@ class Renderer:
         """One world's images from its `mjx.Data` (anything with the pose fields)."""
         scene, cfg = self.scene, self.config
         pose = self.pose(data)
-        dirs = self.rays @ pose.cam_mat.T
+        dirs = raycast.rotate(pose.cam_mat, self.rays)
         xpos, xmat = pose.geom_xpos, pose.geom_xmat
         t, geom = raycast.cast(scene.groups, pose.cam_pos, dirs, xpos, xmat, t_min=scene.near)
         hit = t <= scene.far

@@ -20,8 +20,8 @@ _SHADOW_OFFSET = 1e-4  # m along the normal, so a shadow ray does not hit its ow
 def light_poses(lights: sc.Lights, xpos, xmat):
     """World positions and directions [L, 3] of the lights, from the poses of their bodies."""
     body = jnp.asarray(lights.body)
-    pos = xpos[body] + jnp.einsum("lkj,lj->lk", xmat[body], jnp.asarray(lights.local_pos))
-    xdir = jnp.einsum("lkj,lj->lk", xmat[body], jnp.asarray(lights.local_dir))
+    pos = xpos[body] + raycast.rotate(xmat[body], jnp.asarray(lights.local_pos))
+    xdir = raycast.rotate(xmat[body], jnp.asarray(lights.local_dir))
     return pos, xdir
 
 
@@ -58,15 +58,15 @@ def shade(
     light = (
         jnp.asarray(lights.headlight_ambient)
         + jnp.asarray(lights.headlight_diffuse)
-        * (jnp.maximum(jnp.einsum("...k,k->...", normal, head_l), 0.0)[..., None])
+        * (jnp.maximum(jnp.sum(normal * head_l, -1), 0.0)[..., None])
     )
     if lights.ids.size:
         pos, xdir = light_poses(lights, body_xpos, body_xmat)
         towards, dist, xdir = light_directions(lights, point, pos, xdir)
-        lambert = jnp.maximum(jnp.einsum("...k,...lk->...l", normal, towards), 0.0)
+        lambert = jnp.maximum(jnp.sum(normal[..., None, :] * towards, -1), 0.0)
         # Spot cone: angle between the light's axis and the direction to the point.
         axis = xdir / jnp.linalg.norm(xdir, axis=-1, keepdims=True)
-        cos_angle = jnp.einsum("...lk,lk->...l", -towards, axis)
+        cos_angle = jnp.sum(-towards * axis, -1)
         spot = jnp.where(
             cos_angle >= jnp.asarray(lights.cutoff_cos),
             jnp.maximum(cos_angle, 0.0) ** jnp.asarray(lights.exponent),
