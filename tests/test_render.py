@@ -339,3 +339,20 @@ def test_lights_follow_their_bodies():
     pos, xdir = light_poses(_lights(model), poses.xpos, poses.xmat)
     np.testing.assert_allclose(pos, data.light_xpos, atol=1e-6)
     np.testing.assert_allclose(xdir, data.light_xdir, atol=1e-6)
+
+
+def test_unrolled_and_reduced_nearest_hit_agree(still_life):
+    """The GPU path (unrolled running minimum) picks the same hits as the CPU path (argmin)."""
+    from mvt_jax.render import raycast
+
+    model, data = still_life
+    renderer = Renderer(model, RenderConfig(camera="side", height=32, width=32))
+    poses, scene = scene_poses(data), renderer.scene
+    cam = scene.camera_id
+    dirs = raycast.rotate(poses.cam_xmat[cam], renderer.rays)
+    args = (poses.cam_xpos[cam], dirs, poses.geom_xpos, poses.geom_xmat)
+    t_gpu, g_gpu = jax.jit(lambda *a: raycast.cast(scene.groups, *a, unrolled=True))(*args)
+    t_cpu, g_cpu = jax.jit(lambda *a: raycast.cast(scene.groups, *a, unrolled=False))(*args)
+    np.testing.assert_array_equal(g_gpu, g_cpu)
+    np.testing.assert_array_equal(t_gpu, t_cpu)
+    assert (np.asarray(g_cpu) >= 0).mean() > 0.5

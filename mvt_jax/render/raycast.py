@@ -183,25 +183,38 @@ def _group_hits(group: sc.TypeGroup, origin, direction, xpos, xmat):
     return _HIT[group.geom_type](o, d, size)
 
 
-def cast(groups, origin, direction, xpos, xmat, t_min: float = 0.0):
+def cast(groups, origin, direction, xpos, xmat, t_min: float = 0.0, unrolled: bool | None = None):
     """Nearest hit of each ray over all geoms of `groups`.
 
     origin: [3] or [..., 3]; direction: [..., 3]. Returns (t [...], geom id [...], -1 and +inf for
     a miss). Hits with t < t_min are ignored (the camera's near plane, or a shadow ray's offset).
-    Each group is reduced over its own geoms, then groups are merged elementwise, so no
-    [..., all geoms] array is ever built.
+
+    How the nearest hit is kept depends on the backend (a static choice at trace time). On a GPU,
+    a running elementwise minimum over the geoms, unrolled: XLA's variadic argmin reduction over
+    the few geoms of each group made the cast 15x slower than the distance alone (H100, 4096
+    worlds, 64x64: 134k vs 2.09M images/s), while elementwise every ray's tests fuse into one
+    loop kernel (the whole render went from 111k to 489k images/s). On CPU the opposite holds
+    (the unrolled form renders 7x slower there), so CPU keeps per-group min/argmin reductions.
     """
+    if unrolled is None:
+        unrolled = jax.default_backend() != "cpu"
     origin = jnp.broadcast_to(origin, direction.shape)
     best_t = jnp.full(direction.shape[:-1], INF)
     best_id = jnp.full(direction.shape[:-1], -1, jnp.int32)
     for group in groups:
         t = _group_hits(group, origin, direction, xpos, xmat)
         t = jnp.where(t >= t_min, t, INF)
-        t_near = jnp.min(t, axis=-1)
-        id_near = jnp.asarray(group.geom_ids)[jnp.argmin(t, axis=-1)]
-        closer = t_near < best_t
-        best_t = jnp.where(closer, t_near, best_t)
-        best_id = jnp.where(closer, id_near, best_id)
+        if unrolled:
+            for i, geom_id in enumerate(group.geom_ids):
+                closer = t[..., i] < best_t
+                best_t = jnp.where(closer, t[..., i], best_t)
+                best_id = jnp.where(closer, jnp.int32(geom_id), best_id)
+        else:
+            t_near = jnp.min(t, axis=-1)
+            id_near = jnp.asarray(group.geom_ids)[jnp.argmin(t, axis=-1)]
+            closer = t_near < best_t
+            best_t = jnp.where(closer, t_near, best_t)
+            best_id = jnp.where(closer, id_near, best_id)
     return best_t, best_id
 
 

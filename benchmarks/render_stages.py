@@ -1,0 +1,98 @@
+"""Where the ray-cast renderer's time goes: each stage timed alone on the same batched worlds.
+
+  python benchmarks/render_stages.py --worlds 4096 --size 64
+  python benchmarks/render_stages.py --worlds 8 --size 32 --frames 2   # CPU-sized check
+
+Stages (each a lax.scan of `--frames` frames, compile and run time apart, like
+render_throughput.py): `depth` (nearest distance only), `cast` (nearest hit per pixel: depth
+and segmentation), `render` (cast + normals + shading: RGB, depth, segmentation), `render+flow`
+(two renders and the flow).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from render_throughput import CAMERA, _nudged, batched_data
+from timing import compile_timed, header, timed, write_json
+
+from envs.primitives import primitives_xml
+from mvt_jax.render import RenderConfig, Renderer, raycast
+from mvt_jax.render.renderer import scene_poses
+
+
+def stages(renderer: Renderer):
+    scene = renderer.scene
+
+    def cast(poses):
+        dirs = raycast.rotate(poses.cam_xmat[scene.camera_id], renderer.rays)
+        t, g = raycast.cast(
+            scene.groups, poses.cam_xpos[scene.camera_id], dirs, poses.geom_xpos, poses.geom_xmat
+        )
+        return jnp.sum(jnp.where(g >= 0, t, 0.0)) + jnp.sum(g).astype(jnp.float32)
+
+    def depth_only(poses):  # nearest distance alone: what the geom-id bookkeeping costs
+        dirs = raycast.rotate(poses.cam_xmat[scene.camera_id], renderer.rays)
+        t, _ = raycast.cast(
+            scene.groups, poses.cam_xpos[scene.camera_id], dirs, poses.geom_xpos, poses.geom_xmat
+        )
+        return jnp.sum(jnp.where(jnp.isinf(t), 0.0, t))
+
+    def render(poses):
+        f = renderer.render(poses)
+        return jnp.sum(f.rgb) + jnp.sum(f.depth) + jnp.sum(f.segmentation).astype(jnp.float32)
+
+    def render_flow(poses):
+        moved = poses._replace(geom_xpos=poses.geom_xpos + 1e-3)
+        f0, f1 = renderer.render(poses), renderer.render(moved)
+        flow, mask = renderer.optical_flow(poses, moved, f0, f1)
+        return jnp.sum(flow) + jnp.sum(mask).astype(jnp.float32) + jnp.sum(f0.rgb)
+
+    return {"depth": depth_only, "cast": cast, "render": render, "render+flow": render_flow}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--worlds", type=int, default=4096)
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--frames", type=int, default=10)
+    parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+
+    model = mujoco.MjModel.from_xml_string(primitives_xml(numslices=28))
+    renderer = Renderer(model, RenderConfig(camera=CAMERA, height=args.size, width=args.size))
+    data = batched_data(model, args.worlds)
+    head = header("render_stages", worlds=args.worlds, size=args.size, frames=args.frames)
+    print(json.dumps(head), flush=True)
+    rows = []
+    for name, fn in stages(renderer).items():
+
+        def loop(data, fn=fn):
+            def body(total, i):
+                return total + jnp.sum(jax.vmap(fn)(scene_poses(_nudged(data, i)))), None
+
+            return jax.lax.scan(body, jnp.zeros(()), jnp.arange(args.frames, dtype=jnp.float32))[0]
+
+        compiled, compile_s = compile_timed(loop, data)
+        run_s = timed(compiled, data, reps=args.reps)
+        row = {
+            "stage": name,
+            "compile_s": compile_s,
+            "run_s": run_s,
+            "images_per_s": args.worlds * args.frames / run_s,
+        }
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    write_json(args.json, head, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
