@@ -234,8 +234,12 @@ def surface_normal(scene: sc.Scene, geom, point, xpos, xmat):
     cylinder = jnp.where(
         on_cap[..., None], ez * jnp.sign(x[..., 2:3]), x * jnp.array([1.0, 1.0, 0.0])
     )
-    box_axis = jnp.argmax(jnp.abs(x) / jnp.maximum(size, _EPS), axis=-1)
-    box = jax.nn.one_hot(box_axis, 3, dtype=x.dtype) * jnp.sign(x)
+    # The box face is the axis of largest |x_k| / size_k: comparisons, not an argmax (XLA's
+    # variadic reductions are slow on GPU, see `cast`).
+    r = jnp.abs(x) / jnp.maximum(size, _EPS)
+    on_x = (r[..., 0] >= r[..., 1]) & (r[..., 0] >= r[..., 2])
+    on_y = ~on_x & (r[..., 1] >= r[..., 2])
+    box = jnp.stack([on_x, on_y, ~on_x & ~on_y], axis=-1).astype(x.dtype) * jnp.sign(x)
     cases = {
         sc.PLANE: ez,
         sc.SPHERE: x,
@@ -244,12 +248,21 @@ def surface_normal(scene: sc.Scene, geom, point, xpos, xmat):
         sc.CYLINDER: cylinder,
         sc.BOX: box,
     }
-    mesh_table = _mesh_plane_table(scene)
-    if mesh_table is not None:
-        slot_of_geom, planes = mesh_table
-        p = jnp.asarray(planes)[jnp.asarray(slot_of_geom)[g]]  # [..., F, 4]
-        face = jnp.argmax(jnp.sum(x[..., None, :] * p[..., :3], -1) - p[..., 3], axis=-1)
-        cases[sc.MESH] = jnp.take_along_axis(p[..., :3], face[..., None, None], axis=-2)[..., 0, :]
+    for group in scene.groups:
+        if group.geom_type != sc.MESH:
+            continue
+        # The hit face is the plane the point lies on (largest n . x - c). The planes are static
+        # per mesh geom: a few comparisons per pixel, no per-pixel gather and no argmax.
+        mesh_normal = ez
+        for geom_id, planes in zip(group.geom_ids, group.planes, strict=True):
+            best, normal = -INF, ez
+            for n0, n1, n2, c in planes:
+                score = x[..., 0] * n0 + x[..., 1] * n1 + x[..., 2] * n2 - c
+                better = score > best
+                best = jnp.where(better, score, best)
+                normal = jnp.where(better[..., None], jnp.array([n0, n1, n2], x.dtype), normal)
+            mesh_normal = jnp.where((geom == geom_id)[..., None], normal, mesh_normal)
+        cases[sc.MESH] = mesh_normal
     local = ez
     for geom_type, n in cases.items():
         local = jnp.where((gtype == geom_type)[..., None], n, local)
@@ -262,14 +275,3 @@ def _full_sizes(scene: sc.Scene) -> np.ndarray:
     for g in scene.groups:
         size[g.geom_ids] = g.size
     return size
-
-
-def _mesh_plane_table(scene: sc.Scene):
-    """(slot of each geom into the mesh plane table, planes [slots, F, 4]) or None."""
-    meshes = [g for g in scene.groups if g.geom_type == sc.MESH]
-    if not meshes:
-        return None
-    group = meshes[0]
-    slot = np.zeros(scene.num_geoms, np.int32)
-    slot[group.geom_ids] = np.arange(group.geom_ids.size)
-    return slot, group.planes
