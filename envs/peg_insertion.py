@@ -1,0 +1,467 @@
+"""Peg insertion with vision and touch (after Lee et al., "Making Sense of Vision and Touch").
+
+A compliant Cartesian wrist (slides x, y, z and a yaw hinge, each driven by a PD position
+actuator, so contact produces real forces) holds a peg above a hole whose walls are boxes placed
+along the sides of the peg's cross-section at a chosen clearance. A force/torque sensor sits on a
+jointless body welded between wrist and peg; a fixed camera watches peg and hole and the ray-cast
+renderer (mvt_jax/render) draws its RGB-D images inside the jitted step.
+
+Physics (settings from the probe in REFERENCE.md section E, where MJX and C MuJoCo agreed on the
+outcome of the same scripted insertion): 2 ms steps, implicitfast, Newton, pyramidal cone,
+condim 3, friction 0.3, no margins; armature on the wrist joints and gravity compensation on the
+wrist, sensor and peg bodies; the floor plane in its own contype group so it never pairs with the
+peg; the `max_geom_pairs` custom numeric caps the contacts allocated per geom pair (the 16-gon's
+68 candidate contacts would otherwise dominate the cost). Solver iterations are a config field.
+
+Control: the policy acts at 20 Hz (`control_dt` 0.05 s = 25 physics steps); an action in
+[-1, 1]^4 moves the wrist target by up to `max_delta` (x, y, z in m, yaw in rad) and the target is
+interpolated linearly over the physics steps. The F/T sensor is read at every physics step into a
+ring buffer of the last 32 readings (tared at reset: the hovering reading is subtracted).
+
+Observation: `proprio` [8] (tip position, wrist velocity, yaw, yaw rate), `ft` [32, 6], `contact`
+[] (any peg contact), `pixels/rgb` [H, W, 3] and `pixels/depth` [H, W, 1] when images are on, and
+`privileged_state` (peg tip relative to the hole, yaw, velocities). Self-supervision labels for
+the transition just taken are in `info['labels']`: optical flow t -> t+1 with its mask (images
+on), next tip pose, next contact.
+
+Reward (staged, as the ICRA paper; its constants are not published, ours are PegConfig fields),
+with s = peg tip relative to the hole's top centre:
+  reaching   c_r - (c_r / 2) (tanh(lambda |s|) + tanh(lambda |s_xy|))        in [0, c_r]
+  alignment  2 - c_a |s_xy|            when |s_xy| <= eps_align, above the hole
+  insertion  4 + 2 |s_z| / (h - eps_done)  when |s_xy| <= eps_align and s_z < 0
+  completion 10                        when h - |s_z| <= eps_done (within eps_done of the bottom)
+Success is completion.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from mvt_jax.config import require
+from mvt_jax.render import RenderConfig, Renderer
+from mvt_jax.render.renderer import ScenePoses
+
+PEG_SHAPES = ("square", "triangle", "hexagon", "round", "semicircle")
+FT_WINDOW = 32
+PRIVILEGED_FIELDS = ("s_x", "s_y", "s_z", "yaw", "v_x", "v_y", "v_z", "yaw_rate")
+_FT_BODY_GAP = 0.01  # m between the wrist joint origin and the sensor body
+
+
+@dataclasses.dataclass(frozen=True)
+class PegConfig:
+    """The peg-insertion task. Lengths in metres, angles in radians, time in seconds."""
+
+    peg_shape: str = "square"
+    apothem: float = 0.011  # centre of the cross-section to the middle of a side
+    peg_length: float = 0.08
+    clearance: float = 0.002  # gap between each peg side and its wall
+    hole_depth: float = 0.04
+    wall_thickness: float = 0.01
+    # Physics and control
+    timestep: float = 0.002
+    control_dt: float = 0.05  # 20 Hz policy
+    solver_iterations: int = 10
+    ls_iterations: int = 5
+    max_geom_pairs: int = 8
+    friction: float = 0.3
+    friction_jitter: float = 0.1  # per-world friction uniform in friction * (1 +- jitter)
+    max_delta: tuple[float, float, float, float] = (0.01, 0.01, 0.01, 0.1)  # per control step
+    # Randomisation per world
+    hole_jitter: float = 0.02  # hole centre uniform in +- this (x and y)
+    start_xy_jitter: float = 0.03  # initial tip offset from the hole, x and y
+    start_height: tuple[float, float] = (0.02, 0.05)  # initial tip height above the hole top
+    start_yaw_jitter: float = 0.1
+    camera_jitter: float = 0.0  # m, uniform offset of the camera position per world
+    # Observation
+    image_size: int = 64  # 0 turns images (and flow labels) off
+    episode_length: int = 100  # control steps
+    # Reward
+    reach_scale: float = 1.0  # c_r
+    reach_sharpness: float = 10.0  # lambda, 1/m
+    align_radius: float = 0.01  # eps_align, m
+    align_slope: float = 100.0  # c_a, 1/m
+    done_tolerance: float = 0.005  # eps_done, m from the bottom
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.control_dt / self.timestep))
+
+    def validate(self) -> None:
+        require(
+            self.peg_shape in PEG_SHAPES,
+            f"unknown peg_shape {self.peg_shape!r}; choose one of {PEG_SHAPES}",
+        )
+        require(self.clearance > 0, f"clearance must be > 0 m, got {self.clearance}")
+        for name in ("apothem", "peg_length", "hole_depth", "wall_thickness", "timestep"):
+            require(getattr(self, name) > 0, f"{name} must be > 0, got {getattr(self, name)}")
+        require(
+            self.peg_length > self.hole_depth + _FT_BODY_GAP,
+            "peg_length must exceed hole_depth so the wrist stays above the hole",
+        )
+        require(
+            abs(self.substeps * self.timestep - self.control_dt) < 1e-9 and self.substeps >= 1,
+            f"control_dt {self.control_dt} must be a whole number of timesteps {self.timestep}",
+        )
+        require(
+            self.substeps <= FT_WINDOW,
+            f"{self.substeps} physics steps per control step exceed the F/T window {FT_WINDOW}",
+        )
+        require(self.solver_iterations >= 5, "solver_iterations must be >= 5 (bounces at 2)")
+        require(
+            self.image_size == 0 or 16 <= self.image_size <= 256,
+            f"image_size must be 0 (off) or in [16, 256], got {self.image_size}",
+        )
+        require(
+            len(self.max_delta) == 4 and all(d > 0 for d in self.max_delta),
+            "max_delta needs 4 positive entries (x, y, z, yaw)",
+        )
+        require(
+            self.start_height[0] > 0 and self.start_height[1] >= self.start_height[0],
+            "start_height must be (low, high) with 0 < low <= high",
+        )
+        require(self.done_tolerance < self.hole_depth, "done_tolerance must be < hole_depth")
+
+
+def cross_section(shape: str, apothem: float) -> np.ndarray:
+    """Counter-clockwise vertices [n, 2] of the peg's convex cross-section, centroid at 0."""
+    if shape == "semicircle":
+        # A half disc of radius 2 * apothem: its flat side and arc, centroid moved to 0.
+        radius = 2.0 * apothem
+        angles = np.linspace(0.0, np.pi, 13)
+        verts = np.stack([radius * np.cos(angles), radius * np.sin(angles)], axis=1)
+        verts[:, 1] -= 4.0 * radius / (3.0 * np.pi)
+        return verts
+    sides = {"square": 4, "triangle": 3, "hexagon": 6, "round": 16}[shape]
+    radius = apothem / np.cos(np.pi / sides)
+    angles = 2.0 * np.pi * np.arange(sides) / sides + np.pi / sides
+    return np.stack([radius * np.cos(angles), radius * np.sin(angles)], axis=1)
+
+
+def hole_walls(verts: np.ndarray, clearance: float, thickness: float) -> list[tuple]:
+    """One box per side: (centre xy, yaw, half-length, half-thickness) with its inner face at the
+    side's offset + clearance. Half-lengths are the side's scaled by (offset + c + t) / offset
+    about the centroid, so neighbouring walls meet (exact for regular polygons)."""
+    walls = []
+    for a, b in zip(verts, np.roll(verts, -1, axis=0), strict=True):
+        mid, edge = (a + b) / 2.0, b - a
+        normal = np.array([edge[1], -edge[0]]) / np.linalg.norm(edge)  # outward (CCW polygon)
+        offset = float(mid @ normal)
+        inner = offset + clearance
+        half_len = np.linalg.norm(edge) / 2.0 * (inner + thickness) / offset
+        centre = normal * (inner + thickness / 2.0)
+        walls.append((centre, math.atan2(normal[1], normal[0]), half_len, thickness / 2.0))
+    return walls
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> str:
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    return " ".join(f"{v:.6f}" for v in (*right, *up))
+
+
+def build_mjcf(cfg: PegConfig) -> str:
+    verts = cross_section(cfg.peg_shape, cfg.apothem)
+    half_len = cfg.peg_length / 2.0
+    if cfg.peg_shape == "square":
+        peg_geom = f'type="box" size="{cfg.apothem} {cfg.apothem} {half_len}"'
+        asset = ""
+    else:
+        prism = [f"{x:.6f} {y:.6f} {z:.6f}" for z in (-half_len, half_len) for x, y in verts]
+        asset = f'<mesh name="peg" vertex="{"  ".join(prism)}" maxhullvert="64"/>'
+        peg_geom = 'type="mesh" mesh="peg"'
+    h = cfg.hole_depth
+    walls = "\n".join(
+        f'      <geom name="wall{i}" type="box" pos="{c[0]:.6f} {c[1]:.6f} {h / 2}" '
+        f'euler="0 0 {yaw:.6f}" size="{t:.6f} {hl:.6f} {h / 2}" rgba="0.55 0.45 0.35 1"/>'
+        for i, (c, yaw, hl, t) in enumerate(hole_walls(verts, cfg.clearance, cfg.wall_thickness))
+    )
+    reach = float(np.linalg.norm(verts, axis=1).max()) + cfg.clearance + cfg.wall_thickness + 0.005
+    eye = np.array([0.0, -0.28, 0.22])
+    return f"""<mujoco model="peg_insertion">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{cfg.timestep}" integrator="implicitfast" solver="Newton" cone="pyramidal"
+          iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}" impratio="1"/>
+  <custom><numeric name="max_geom_pairs" data="{cfg.max_geom_pairs}"/></custom>
+  <visual><map znear="0.01"/><headlight ambient="0.3 0.3 0.3" diffuse="0.4 0.4 0.4"/></visual>
+  <asset>{asset}</asset>
+  <default><geom condim="3" friction="{cfg.friction} 0.005 0.0001" margin="0"/></default>
+  <worldbody>
+    <light name="top" pos="0.1 -0.1 0.8" dir="-0.1 0.1 -1" diffuse="0.6 0.6 0.6"/>
+    <geom name="table" type="plane" size="0.4 0.4 0.01" contype="2" conaffinity="2"
+          rgba="0.75 0.75 0.72 1"/>
+    <body name="hole" mocap="true" pos="0 0 0">
+      <geom name="hole_floor" type="box" pos="0 0 -0.005" size="{reach} {reach} 0.005"
+            rgba="0.4 0.35 0.3 1"/>
+{walls}
+    </body>
+    <body name="wrist" pos="0 0 0" gravcomp="1">
+      <joint name="x" type="slide" axis="1 0 0" armature="0.05" damping="0"/>
+      <joint name="y" type="slide" axis="0 1 0" armature="0.05"/>
+      <joint name="z" type="slide" axis="0 0 1" armature="0.05"/>
+      <joint name="yaw" type="hinge" axis="0 0 1" armature="0.01"/>
+      <geom name="wrist" type="box" size="0.02 0.02 0.01" pos="0 0 0.01" contype="0"
+            conaffinity="0" mass="0.5" rgba="0.3 0.3 0.35 1"/>
+      <body name="ft" pos="0 0 -{_FT_BODY_GAP}" gravcomp="1">
+        <site name="ft" size="0.005"/>
+        <geom name="ft" type="box" size="0.015 0.015 0.003" contype="0" conaffinity="0"
+              mass="0.05" rgba="0.2 0.5 0.8 1"/>
+        <body name="peg" pos="0 0 -{half_len}" gravcomp="1">
+          <geom name="peg" {peg_geom} mass="0.15" rgba="0.85 0.2 0.15 1"/>
+        </body>
+      </body>
+    </body>
+    <camera name="front" pos="{eye[0]} {eye[1]} {eye[2]}" fovy="45"
+            xyaxes="{_look_at(eye, np.array([0.0, 0.0, 0.03]))}"/>
+  </worldbody>
+  <actuator>
+    <position name="x" joint="x" kp="1000" kv="40"/>
+    <position name="y" joint="y" kp="1000" kv="40"/>
+    <position name="z" joint="z" kp="300" kv="25"/>
+    <position name="yaw" joint="yaw" kp="5" kv="0.5"/>
+  </actuator>
+  <sensor>
+    <force name="ft_force" site="ft"/>
+    <torque name="ft_torque" site="ft"/>
+  </sensor>
+</mujoco>"""
+
+
+def staged_reward(s: jax.Array, cfg: PegConfig) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The staged reward of the peg tip offset s [3] from the hole's top centre, and its stage."""
+    dist, dist_xy = jnp.linalg.norm(s), jnp.linalg.norm(s[:2])
+    lam, c_r = cfg.reach_sharpness, cfg.reach_scale
+    reaching = c_r - c_r / 2.0 * (jnp.tanh(lam * dist) + jnp.tanh(lam * dist_xy))
+    aligned = dist_xy <= cfg.align_radius
+    inside = aligned & (s[2] < 0.0)
+    done = inside & (cfg.hole_depth - jnp.abs(s[2]) <= cfg.done_tolerance)
+    reward = jnp.where(aligned, 2.0 - cfg.align_slope * dist_xy, reaching)
+    reward = jnp.where(
+        inside, 4.0 + 2.0 * jnp.abs(s[2]) / (cfg.hole_depth - cfg.done_tolerance), reward
+    )
+    reward = jnp.where(done, 10.0, reward)
+    stage = {
+        "stage/reaching": (~aligned).astype(jnp.float32),
+        "stage/alignment": (aligned & ~inside).astype(jnp.float32),
+        "stage/insertion": (inside & ~done).astype(jnp.float32),
+        "stage/completion": done.astype(jnp.float32),
+    }
+    return reward, stage
+
+
+class PegInsertion(Env):
+    """One world of the peg-insertion task (brax Env; batch it with vmap)."""
+
+    def __init__(self, config: PegConfig | None = None):
+        self.config = config or PegConfig()
+        self.config.validate()
+        self.mj_model = mujoco.MjModel.from_xml_string(build_mjcf(self.config))
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self._data0 = mjx.make_data(self.mjx_model)
+        self.peg_geom = self.mj_model.geom("peg").id
+        self.hole_geoms = np.array(
+            [
+                i
+                for i in range(self.mj_model.ngeom)
+                if self.mj_model.geom(i).name.startswith(("wall", "hole"))
+            ]
+        )
+        self.tip_offset = self.config.peg_length + _FT_BODY_GAP  # wrist origin to peg tip
+        self.camera = self.mj_model.camera("front").id
+        self.renderer = None
+        if self.config.image_size:
+            size = self.config.image_size
+            self.renderer = Renderer(
+                self.mj_model, RenderConfig(camera="front", height=size, width=size)
+            )
+
+    # --- brax Env interface -------------------------------------------------------------------
+    @property
+    def observation_size(self) -> dict[str, tuple[int, ...]]:
+        sizes = {
+            "proprio": (8,),
+            "ft": (FT_WINDOW, 6),
+            "contact": (),
+            "privileged_state": (len(PRIVILEGED_FIELDS),),
+        }
+        if self.renderer is not None:
+            size = self.config.image_size
+            sizes.update({"pixels/rgb": (size, size, 3), "pixels/depth": (size, size, 1)})
+        return sizes
+
+    @property
+    def action_size(self) -> int:
+        return 4
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    def reset(self, rng: jax.Array) -> State:
+        cfg = self.config
+        k_hole, k_xy, k_z, k_yaw, k_fric, k_cam, k_next = jax.random.split(rng, 7)
+        hole_xy = jax.random.uniform(k_hole, (2,), minval=-cfg.hole_jitter, maxval=cfg.hole_jitter)
+        tip_xy = hole_xy + jax.random.uniform(
+            k_xy, (2,), minval=-cfg.start_xy_jitter, maxval=cfg.start_xy_jitter
+        )
+        tip_z = cfg.hole_depth + jax.random.uniform(
+            k_z, (), minval=cfg.start_height[0], maxval=cfg.start_height[1]
+        )
+        yaw = jax.random.uniform(
+            k_yaw, (), minval=-cfg.start_yaw_jitter, maxval=cfg.start_yaw_jitter
+        )
+        wrist = jnp.concatenate([tip_xy, (tip_z + self.tip_offset)[None], yaw[None]])
+        data = self._data0.replace(
+            qpos=wrist,
+            ctrl=wrist,
+            mocap_pos=jnp.concatenate([hole_xy, jnp.zeros(1)])[None],
+        )
+        friction = cfg.friction * jax.random.uniform(
+            k_fric, (), minval=1 - cfg.friction_jitter, maxval=1 + cfg.friction_jitter
+        )
+        data = mjx.forward(self._model(friction), data)
+        tare = data.sensordata[:6]
+        info = {
+            "rng": k_next,
+            "target": wrist,
+            "hole": jnp.concatenate([hole_xy, jnp.asarray([cfg.hole_depth])]),
+            "friction": friction,
+            "tare": tare,
+            "camera_offset": jax.random.uniform(
+                k_cam, (3,), minval=-cfg.camera_jitter, maxval=cfg.camera_jitter
+            ),
+            "steps": jnp.zeros((), jnp.int32),
+        }
+        ft = jnp.zeros((FT_WINDOW, 6))
+        obs, frame = self._observe(data, ft, info)
+        info["frame"] = frame
+        info["labels"] = self._labels(data, data, frame, frame, obs)
+        reward, stage = staged_reward(obs["privileged_state"][:3], cfg)
+        zero = jnp.zeros(())
+        metrics = {"reward/staged": zero, "success": stage["stage/completion"], **stage}
+        return State(data, obs, zero, zero, metrics, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        cfg = self.config
+        info = state.info
+        model = self._model(info["friction"])
+        delta = jnp.clip(action, -1.0, 1.0) * jnp.asarray(cfg.max_delta)
+        start = info["target"]
+        target = start + delta
+
+        def physics(data, fraction):
+            data = data.replace(ctrl=start + fraction * delta)
+            data = mjx.step(model, data)
+            return data, data.sensordata[:6] - info["tare"]
+
+        fractions = (jnp.arange(cfg.substeps, dtype=jnp.float32) + 1.0) / cfg.substeps
+        data, readings = jax.lax.scan(physics, state.pipeline_state, fractions)
+        ft = jnp.concatenate([state.obs["ft"], readings])[-FT_WINDOW:]
+
+        info = {**info, "target": target, "steps": info["steps"] + 1}
+        obs, frame = self._observe(data, ft, info)
+        labels = self._labels(state.pipeline_state, data, info["frame"], frame, obs)
+        info.update(frame=frame, labels=labels)
+        reward, stage = staged_reward(obs["privileged_state"][:3], cfg)
+        metrics = dict(state.metrics)
+        metrics.update({"reward/staged": reward, "success": stage["stage/completion"], **stage})
+        done = jnp.zeros(())
+        return state.replace(
+            pipeline_state=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info
+        )
+
+    # --- pieces -------------------------------------------------------------------------------
+    def _model(self, friction: jax.Array) -> mjx.Model:
+        """The model with this world's friction on the peg (MJX combines pairs by max)."""
+        friction_table = self.mjx_model.geom_friction.at[self.peg_geom, 0].set(friction)
+        return self.mjx_model.replace(geom_friction=friction_table)
+
+    def tip_position(self, data: mjx.Data) -> jax.Array:
+        return data.qpos[:3] - jnp.array([0.0, 0.0, self.tip_offset])
+
+    def in_contact(self, data: mjx.Data) -> jax.Array:
+        contact = data._impl.contact
+        touches_peg = (contact.geom[:, 0] == self.peg_geom) | (contact.geom[:, 1] == self.peg_geom)
+        return jnp.any(touches_peg & (contact.dist < 1e-4)).astype(jnp.float32)
+
+    def privileged_state(self, data: mjx.Data, info: dict) -> jax.Array:
+        s = self.tip_position(data) - info["hole"]
+        return jnp.concatenate([s, data.qpos[3:4], data.qvel[:4]])
+
+    def render(self, data: mjx.Data, info: dict):
+        poses = ScenePoses(
+            data.geom_xpos,
+            data.geom_xmat,
+            data.cam_xpos.at[self.camera].add(info["camera_offset"]),
+            data.cam_xmat,
+            data.xpos,
+            data.xmat,
+        )
+        return poses, self.renderer.render(poses)
+
+    def _observe(self, data: mjx.Data, ft: jax.Array, info: dict):
+        tip = self.tip_position(data)
+        obs = {
+            "proprio": jnp.concatenate([tip, data.qvel[:3], data.qpos[3:4], data.qvel[3:4]]),
+            "ft": ft,
+            "contact": self.in_contact(data),
+            "privileged_state": self.privileged_state(data, info),
+        }
+        frame = None
+        if self.renderer is not None:
+            poses, frame = self.render(data, info)
+            obs["pixels/rgb"] = frame.rgb
+            obs["pixels/depth"] = frame.depth[..., None]
+            frame = (poses, frame)
+        return obs, frame
+
+    def _labels(self, data0, data1, frame0, frame1, obs1) -> dict[str, jax.Array]:
+        labels = {
+            "ee_next": jnp.concatenate([self.tip_position(data1), data1.qpos[3:4]]),
+            "contact_next": obs1["contact"],
+        }
+        if frame0 is not None:
+            (poses0, f0), (poses1, f1) = frame0, frame1
+            flow, mask = self.renderer.optical_flow(poses0, poses1, f0, f1)
+            labels.update(flow=flow, flow_mask=mask.astype(jnp.float32))
+        return labels
+
+
+def random_action(rng: jax.Array) -> jax.Array:
+    return jax.random.uniform(rng, (4,), minval=-1.0, maxval=1.0)
+
+
+def heuristic_action(env: PegInsertion, state: State, aim_error: jax.Array | None = None):
+    """Above the hole, descend, spiral outwards while stuck on the rim under contact, insert.
+
+    Uses the privileged tip offset (a scripted expert, as the paper's data collection); aim_error
+    [2] (m) shifts where it believes the hole is, so that the spiral search gets exercised.
+    Pressing is force-limited: the z target never runs more than 1 cm below the wrist.
+    """
+    cfg = env.config
+    s = state.obs["privileged_state"][:3]
+    target = state.info["target"]
+    if aim_error is not None:
+        s = s.at[:2].add(-aim_error)
+    xy_error = jnp.linalg.norm(s[:2])
+    stuck = (state.obs["contact"] > 0) & (s[2] > -0.003)
+    t = state.info["steps"].astype(jnp.float32)
+    radius = jnp.minimum(0.0004 * t, 0.003) * stuck
+    spiral = radius * jnp.array([jnp.cos(0.9 * t), jnp.sin(0.9 * t)])
+    goal_xy = target[:2] - s[:2] + spiral
+    hover = 0.01  # m above the hole top while still moving sideways
+    wrist_z = state.obs["proprio"][2] + env.tip_offset
+    above = (xy_error > 0.0015) & (s[2] > 0.0) & ~stuck
+    descend = jnp.maximum(target[2] - 0.008, wrist_z - 0.01)
+    goal_z = jnp.where(above, target[2] - s[2] + hover, descend)
+    goal = jnp.concatenate([goal_xy, goal_z[None], jnp.zeros(1)])
+    return jnp.clip((goal - target) / jnp.asarray(cfg.max_delta), -1.0, 1.0)
