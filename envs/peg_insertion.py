@@ -28,7 +28,7 @@ Reward (staged, as the ICRA paper; its constants are not published, ours are Peg
 with s = peg tip relative to the hole's top centre:
   reaching   c_r - (c_r / 2) (tanh(lambda |s|) + tanh(lambda |s_xy|))        in [0, c_r]
   alignment  2 - c_a |s_xy|            when |s_xy| <= eps_align, above the hole
-  insertion  4 + 2 |s_z| / (h - eps_done)  when |s_xy| <= eps_align and s_z < 0
+  insertion  4 + 2 |s_z| / (h - eps_done)  when s_z < 0 within clearance + 1 mm of the axis
   completion 10                        when h - |s_z| <= eps_done (within eps_done of the bottom)
 Success is completion.
 """
@@ -242,7 +242,9 @@ def staged_reward(s: jax.Array, cfg: PegConfig) -> tuple[jax.Array, dict[str, ja
     lam, c_r = cfg.reach_sharpness, cfg.reach_scale
     reaching = c_r - c_r / 2.0 * (jnp.tanh(lam * dist) + jnp.tanh(lam * dist_xy))
     aligned = dist_xy <= cfg.align_radius
-    inside = aligned & (s[2] < 0.0)
+    # Below the top only counts inside the hole: within the clearance (+1 mm for contact
+    # softness) of its axis; a peg pressed into the rim beside it is not inserting.
+    inside = (dist_xy <= cfg.clearance + 0.001) & (s[2] < 0.0)
     done = inside & (cfg.hole_depth - jnp.abs(s[2]) <= cfg.done_tolerance)
     reward = jnp.where(aligned, 2.0 - cfg.align_slope * dist_xy, reaching)
     reward = jnp.where(

@@ -1,0 +1,148 @@
+"""Peg insertion: shapes under vmap, touch physics, the heuristic, reward stages, bad input."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.peg_insertion import (
+    FT_WINDOW,
+    PegConfig,
+    PegInsertion,
+    cross_section,
+    heuristic_action,
+    hole_walls,
+    staged_reward,
+)
+
+WORLDS = 4
+STEPS = 40  # the heuristic inserts within about 30 control steps
+
+
+@pytest.fixture(scope="module")
+def peg_env():
+    return PegInsertion(PegConfig(image_size=16))
+
+
+@pytest.fixture(scope="module")
+def peg_batched(peg_env):
+    @chex.assert_max_traces(n=1)
+    def step(state, action):
+        return jax.vmap(peg_env.step)(state, action)
+
+    policy = jax.jit(jax.vmap(lambda s, aim: heuristic_action(peg_env, s, aim), in_axes=(0, None)))
+    return jax.jit(jax.vmap(peg_env.reset)), jax.jit(step), policy
+
+
+def _rollout(peg_batched, aim_error, steps=STEPS):
+    reset, step, policy = peg_batched
+    state = reset(jax.random.split(jax.random.PRNGKey(0), WORLDS))
+    states = [state]
+    for _ in range(steps):
+        state = step(state, policy(state, aim_error))
+        states.append(state)
+    return states
+
+
+@pytest.fixture(scope="module")
+def heuristic_run(peg_batched):
+    return _rollout(peg_batched, jnp.zeros(2))
+
+
+def test_shapes_and_finiteness_under_vmap(peg_env, heuristic_run):
+    state = heuristic_run[-1]
+    for key, shape in peg_env.observation_size.items():
+        assert state.obs[key].shape == (WORLDS, *shape), key
+        assert bool(jnp.all(jnp.isfinite(state.obs[key]))), key
+    labels = state.info["labels"]
+    assert labels["flow"].shape == (WORLDS, 16, 16, 2)
+    assert labels["flow_mask"].shape == (WORLDS, 16, 16)
+    assert labels["ee_next"].shape == (WORLDS, 4)
+    assert state.obs["ft"].shape == (WORLDS, FT_WINDOW, 6)
+    assert float(state.obs["pixels/depth"].min()) > 0.0
+    # Something moved between frames somewhere in the rollout: the flow label is not all zero.
+    assert max(float(jnp.abs(s.info["labels"]["flow"]).max()) for s in heuristic_run[1:6]) > 0.1
+
+
+def test_heuristic_inserts_and_presses_with_the_controller_force(
+    peg_env, peg_batched, heuristic_run
+):
+    final = heuristic_run[-1]
+    np.testing.assert_array_equal(final.metrics["success"], 1.0)
+    s = np.asarray(final.obs["privileged_state"][:, :3])
+    assert np.all(s[:, 2] < -(peg_env.config.hole_depth - peg_env.config.done_tolerance))
+    # Pressing on the hole floor: the z target sits 1 cm below the wrist, kp_z = 300 N/m, so the
+    # tared sensor reads about -3 N along z (the wrist pushes the peg down).
+    fz = np.asarray(final.obs["ft"][:, -1, 2])
+    np.testing.assert_allclose(fz, -3.0, atol=0.3)
+    assert np.all(np.asarray(final.obs["contact"]) == 1.0)
+    # Holding still in the air nothing touches and the tared sensor reads ~0.
+    _, step, _ = peg_batched
+    hover = step(heuristic_run[0], jnp.zeros((WORLDS, 4)))
+    assert np.all(np.abs(np.asarray(hover.obs["ft"][:, -1, :3])) < 0.05)
+    assert np.all(np.asarray(hover.obs["contact"]) == 0.0)
+
+
+def test_peg_on_the_rim_is_not_a_success(peg_batched):
+    # Aiming 8 mm off (clearance 2 mm, spiral reach 3 mm) lands the peg on the wall tops.
+    final = _rollout(peg_batched, jnp.array([0.008, 0.0]), steps=25)[-1]
+    np.testing.assert_array_equal(final.metrics["success"], 0.0)
+    s = np.asarray(final.obs["privileged_state"][:, :3])
+    assert np.all(s[:, 2] > -0.004)  # still at the top of the hole
+    assert np.all(np.asarray(final.reward) < 4.0)
+    assert np.all(np.asarray(final.obs["ft"][:, -1, 2]) < -1.0)  # pressing on the rim
+
+
+def test_reward_rises_as_the_peg_approaches_and_enters():
+    cfg = PegConfig()
+    path = [
+        (0.06, 0.04, 0.05),
+        (0.03, 0.02, 0.03),
+        (0.012, 0.0, 0.01),
+        (0.005, 0.0, 0.01),
+        (0.0, 0.0, 0.005),
+        (0.0, 0.0, -0.01),
+        (0.0, 0.0, -0.03),
+        (0.0, 0.0, -0.038),
+    ]
+    rewards = [float(staged_reward(jnp.asarray(s), cfg)[0]) for s in path]
+    assert all(b > a for a, b in zip(rewards, rewards[1:], strict=False)), rewards
+    # Hand-computed: alignment 2 - 100 * 0.005 = 1.5; insertion 4 + 2 * 0.01 / 0.035; completion.
+    np.testing.assert_allclose(rewards[3], 1.5, atol=1e-6)
+    np.testing.assert_allclose(rewards[5], 4.0 + 2.0 * 0.01 / 0.035, atol=1e-5)
+    assert rewards[-1] == 10.0
+    _, stage = staged_reward(jnp.asarray(path[-1]), cfg)
+    assert float(stage["stage/completion"]) == 1.0
+    # Deep but off-axis (beside the hole, not in it) is not insertion.
+    _, stage = staged_reward(jnp.asarray((0.03, 0.0, -0.038)), cfg)
+    assert float(stage["stage/reaching"]) == 1.0
+
+
+@pytest.mark.parametrize("shape", ["square", "triangle", "hexagon", "round", "semicircle"])
+def test_hole_walls_sit_at_the_clearance(shape):
+    verts = cross_section(shape, 0.011)
+    # Centred on its area centroid (shoelace formula), so the peg's axis is the hole's.
+    x, y = verts[:, 0], verts[:, 1]
+    cross = x * np.roll(y, -1) - np.roll(x, -1) * y
+    centroid = np.array([(x + np.roll(x, -1)) @ cross, (y + np.roll(y, -1)) @ cross])
+    assert np.abs(centroid / (3.0 * cross.sum())).max() < 2e-4
+    for centre, yaw, _, half_t in hole_walls(verts, 0.002, 0.01):
+        normal = np.array([np.cos(yaw), np.sin(yaw)])
+        inner = centre @ normal - half_t
+        # Every vertex of the peg sits at least the clearance inside each wall's inner face.
+        gap = inner - verts @ normal
+        np.testing.assert_allclose(gap.min(), 0.002, atol=1e-9)
+
+
+def test_clear_errors_for_bad_configs():
+    with pytest.raises(ValueError, match="unknown peg_shape 'star'"):
+        PegInsertion(PegConfig(peg_shape="star"))
+    with pytest.raises(ValueError, match="clearance must be > 0"):
+        PegInsertion(PegConfig(clearance=0.0))
+    with pytest.raises(ValueError, match="image_size"):
+        PegInsertion(PegConfig(image_size=8))
+    with pytest.raises(ValueError, match="whole number of timesteps"):
+        PegInsertion(PegConfig(control_dt=0.0503))
