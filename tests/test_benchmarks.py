@@ -29,3 +29,15 @@ def test_render_throughput_runs(tmp_path):
     assert row["mjx_ray_depth_images_per_s"] > 0
     assert row["ratio_to_mjx_ray"] > 0
     assert result["visible_geoms"] == 16
+
+
+def test_peg_env_throughput_runs(tmp_path):
+    result = _run(
+        "peg_env_throughput.py",
+        *("--worlds", "2", "--steps", "1", "--reps", "1", "--shapes", "square"),
+        *("--c-worlds", "4", "--opengl-frames", "2", "--image-size", "16"),
+        tmp_path=tmp_path,
+    )
+    assert [row["images"] for row in result["rows"]] == [False, True]
+    for row in result["rows"]:
+        assert row["control_steps_per_s"] > 0 and row["c_physics_steps_per_s"] > 0

@@ -1,0 +1,153 @@
+"""Peg-insertion environment throughput: control steps/s, physics only and with RGB-D + touch.
+
+  python benchmarks/peg_env_throughput.py                                       # GPU sizes
+  python benchmarks/peg_env_throughput.py --worlds 4 --steps 2 --shapes square  # CPU-sized check
+
+For each peg shape and number of worlds, one jitted program runs `--steps` control steps (random
+actions; 25 physics steps each, F/T ring buffer, contact flag) in a lax.scan over vmapped worlds:
+once with images off (physics only) and once with `--image-size` RGB-D observations from the ray
+caster (plus the flow label the env computes with them). A sum over every observation keeps them
+live. Compile time (lower + compile) and run time (median of `--reps` calls) are reported apart.
+
+Peers in the same run, on the same MJCF: C MuJoCo through `mujoco.rollout` on every CPU core
+(open-loop random controls, physics only), and MuJoCo's OpenGL renderer drawing the same camera's
+RGB and depth (one context, 2 passes per observation, no shadows or multisampling). A peer that
+cannot run says why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import rollout  # noqa: E402
+from timing import compile_timed, header, timed, write_json  # noqa: E402
+
+from envs.peg_insertion import PegConfig, PegInsertion  # noqa: E402
+
+
+def mjx_control_steps(env: PegInsertion, worlds: int, steps: int, reps: int) -> dict:
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), worlds))
+
+    def run(state, key):
+        def body(carry, key):
+            state, total = carry
+            action = jax.random.uniform(key, (worlds, 4), minval=-1.0, maxval=1.0)
+            state = jax.vmap(env.step)(state, action)
+            live = sum(jnp.sum(v) for v in state.obs.values())
+            return (state, total + live), None
+
+        return jax.lax.scan(body, (state, jnp.zeros(())), jax.random.split(key, steps))[0]
+
+    try:
+        compiled, compile_s = compile_timed(run, state, jax.random.PRNGKey(1))
+        run_s = timed(compiled, state, jax.random.PRNGKey(1), reps=reps)
+    except Exception as exc:  # noqa: BLE001 - out of memory at the largest sizes: say so
+        return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
+    return {
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "control_steps_per_s": worlds * steps / run_s,
+        "physics_steps_per_s": worlds * steps * env.config.substeps / run_s,
+    }
+
+
+def c_mujoco_physics(env: PegInsertion, worlds: int, steps: int) -> dict:
+    model = env.mj_model
+    nthread = os.cpu_count() or 1
+    data = mujoco.MjData(model)
+    data.qpos[:] = [0.0, 0.0, env.config.hole_depth + 0.03 + env.tip_offset, 0.0]
+    data.ctrl[:] = data.qpos
+    mujoco.mj_forward(model, data)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.zeros(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, state0, spec)
+    nstep = steps * env.config.substeps
+    rng = np.random.default_rng(0)
+    ctrl = data.qpos + 0.01 * rng.uniform(-1, 1, (worlds, nstep, model.nu))
+    datas = [mujoco.MjData(model) for _ in range(nthread)]
+    args = (model, datas, np.tile(state0, (worlds, 1)), ctrl)
+    rollout.rollout(*args)  # warm-up (thread pool, allocation)
+    start = time.perf_counter()
+    rollout.rollout(*args)
+    elapsed = time.perf_counter() - start
+    return {
+        "c_threads": nthread,
+        "c_physics_steps_per_s": worlds * nstep / elapsed,
+        "c_control_steps_per_s": worlds * steps / elapsed,
+    }
+
+
+def opengl_rgbd(env: PegInsertion, size: int, frames: int) -> dict:
+    try:
+        model, data = env.mj_model, mujoco.MjData(env.mj_model)
+        data.qpos[2] = env.config.hole_depth + 0.03 + env.tip_offset
+        mujoco.mj_forward(model, data)
+        model.vis.quality.offsamples = 0
+        gl = mujoco.Renderer(model, size, size)
+        start = time.perf_counter()
+        for _ in range(frames):
+            data.qpos[0] += 1e-4
+            mujoco.mj_kinematics(model, data)
+            gl.update_scene(data, camera="front")
+            gl.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0  # the ray caster draws none here
+            gl.render()
+            gl.enable_depth_rendering()
+            gl.render()
+            gl.disable_depth_rendering()
+        elapsed = time.perf_counter() - start
+        gl.close()
+        return {"opengl_rgbd_per_s": frames / elapsed}
+    except Exception as exc:  # noqa: BLE001 - a peer that cannot run says why
+        return {"opengl_error": f"{type(exc).__name__}: {exc}"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--worlds", type=int, nargs="+", default=[1024, 4096, 16384])
+    parser.add_argument("--shapes", nargs="+", default=["square", "hexagon"])
+    parser.add_argument("--steps", type=int, default=10, help="control steps per timed call")
+    parser.add_argument("--reps", type=int, default=3)
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--c-worlds", type=int, default=4096, help="batch for C MuJoCo")
+    parser.add_argument("--opengl-frames", type=int, default=100)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+
+    head = header("peg_env_throughput", image_size=args.image_size, steps=args.steps)
+    print(json.dumps(head), flush=True)
+    rows = []
+    for shape in args.shapes:
+        physics_env = PegInsertion(PegConfig(peg_shape=shape, image_size=0))
+        image_env = PegInsertion(
+            dataclasses.replace(physics_env.config, image_size=args.image_size)
+        )
+        peers = {
+            **c_mujoco_physics(physics_env, args.c_worlds, args.steps),
+            **opengl_rgbd(physics_env, args.image_size, args.opengl_frames),
+        }
+        print(json.dumps({"shape": shape, **peers}), flush=True)
+        for worlds in args.worlds:
+            for images, env in ((False, physics_env), (True, image_env)):
+                row = {"shape": shape, "worlds": worlds, "images": images}
+                row.update(mjx_control_steps(env, worlds, args.steps, args.reps))
+                row.update(peers)
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    write_json(args.json, head, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
