@@ -1,0 +1,149 @@
+"""Self-supervised datasets for the peg task, collected with batched rollouts on device.
+
+As in Lee et al.: a mix of random and scripted contact-seeking episodes. Each episode follows the
+heuristic (with a per-episode error in where it believes the hole is, so it also lands on the rim
+and spirals, plus action noise) with probability `heuristic_fraction`, else uniform random
+actions. One sample per control step: the observation at t (RGB as uint8, depth, F/T window,
+proprio), the action taken and the labels of the transition t -> t+1 (optical flow and its mask,
+next tip pose, next contact). `unpaired_index` names, for each sample, another sample whose tip
+is at least `unpaired_min_distance` away (the released code's 6 cm rule), for the pairing
+objective. Train and validation are split by episode. Everything is a function of (config, seed).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from envs.peg_insertion import PegInsertion, heuristic_action
+from mvt_jax.config import require
+
+
+@dataclasses.dataclass(frozen=True)
+class PegDataConfig:
+    num_episodes: int = 64
+    episode_length: int = 50  # control steps
+    parallel_episodes: int = 64  # worlds per jitted collection call
+    heuristic_fraction: float = 0.7
+    action_noise: float = 0.3  # std of Gaussian noise on heuristic actions (in [-1, 1] units)
+    aim_error: float = 0.004  # m, std of the heuristic's belief error about the hole centre
+    unpaired_min_distance: float = 0.06  # m between the tips of a sample and its unpaired partner
+    unpaired_candidates: int = 32  # random candidates tried per sample
+    val_fraction: float = 0.1
+
+    def validate(self) -> None:
+        require(self.num_episodes >= 2, "data.num_episodes must be >= 2 (train and validation)")
+        require(self.episode_length >= 2, "data.episode_length must be >= 2")
+        require(self.parallel_episodes >= 1, "data.parallel_episodes must be >= 1")
+        require(0.0 <= self.heuristic_fraction <= 1.0, "data.heuristic_fraction in [0, 1]")
+        require(self.action_noise >= 0 and self.aim_error >= 0, "noise stds must be >= 0")
+        require(0.0 < self.val_fraction < 1.0, "data.val_fraction must be in (0, 1)")
+
+
+def _collect_chunk(env: PegInsertion, cfg: PegDataConfig, worlds: int):
+    """A jitted function key -> samples [worlds, T, ...] for `worlds` parallel episodes."""
+
+    def episode_policy(key):
+        k_kind, k_aim = jax.random.split(key)
+        scripted = jax.random.bernoulli(k_kind, cfg.heuristic_fraction)
+        aim = cfg.aim_error * jax.random.normal(k_aim, (2,))
+        return scripted, aim
+
+    def act(state, scripted, aim, key):
+        k_noise, k_random = jax.random.split(key)
+        scripted_action = heuristic_action(env, state, aim)
+        scripted_action += cfg.action_noise * jax.random.normal(k_noise, (4,))
+        random_action = jax.random.uniform(k_random, (4,), minval=-1.0, maxval=1.0)
+        return jnp.clip(jnp.where(scripted, scripted_action, random_action), -1.0, 1.0)
+
+    def one_world(key):
+        k_reset, k_policy, k_steps = jax.random.split(key, 3)
+        scripted, aim = episode_policy(k_policy)
+        state = env.reset(k_reset)
+
+        def body(state, key):
+            action = act(state, scripted, aim, key)
+            nxt = env.step(state, action)
+            labels = nxt.info["labels"]
+            sample = {
+                "rgb": jnp.round(state.obs["pixels/rgb"] * 255).astype(jnp.uint8),
+                "depth": state.obs["pixels/depth"],
+                "ft": state.obs["ft"],
+                "proprio": state.obs["proprio"],
+                "action": action,
+                "flow": labels["flow"],
+                "flow_mask": labels["flow_mask"].astype(jnp.uint8),
+                "contact_next": labels["contact_next"],
+                "ee_next": labels["ee_next"],
+                "success": nxt.metrics["success"],
+                "scripted": scripted.astype(jnp.float32),
+            }
+            return nxt, sample
+
+        return jax.lax.scan(body, state, jax.random.split(k_steps, cfg.episode_length))[1]
+
+    return jax.jit(jax.vmap(one_world))
+
+
+def unpaired_partners(tips: np.ndarray, min_distance: float, candidates: int, seed: int):
+    """For each tip position [N, 3], the index of a sample at least min_distance away: the first
+    of `candidates` random draws that qualifies, else the farthest of them."""
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, len(tips), size=(len(tips), candidates))
+    dist = np.linalg.norm(tips[draws] - tips[:, None, :], axis=-1)
+    far = dist >= min_distance
+    pick = np.where(far.any(1), far.argmax(1), dist.argmax(1))
+    return draws[np.arange(len(tips)), pick].astype(np.int32)
+
+
+def collect(env: PegInsertion, cfg: PegDataConfig, seed: int, progress: bool = True) -> dict:
+    """The dataset as host numpy arrays [N, ...] plus episode ids, split and unpaired partners."""
+    cfg.validate()
+    if env.renderer is None:
+        raise ValueError("peg data needs images: build the env with image_size > 0")
+    chunks = math.ceil(cfg.num_episodes / cfg.parallel_episodes)
+    worlds = min(cfg.parallel_episodes, cfg.num_episodes)
+    collect_chunk = _collect_chunk(env, cfg, worlds)
+    parts = []
+    key = jax.random.PRNGKey(seed)
+    for chunk in tqdm(
+        range(chunks), desc="collect peg episodes", unit="chunk", disable=not progress
+    ):
+        chunk_key = jax.random.fold_in(key, chunk)
+        parts.append(jax.device_get(collect_chunk(jax.random.split(chunk_key, worlds))))
+    data = {k: np.concatenate([p[k] for p in parts])[: cfg.num_episodes] for k in parts[0]}
+    episodes, steps = data["action"].shape[:2]
+    data = {k: v.reshape(episodes * steps, *v.shape[2:]) for k, v in data.items()}
+    data["episode"] = np.repeat(np.arange(episodes, dtype=np.int32), steps)
+    data["unpaired_index"] = unpaired_partners(
+        data["proprio"][:, :3], cfg.unpaired_min_distance, cfg.unpaired_candidates, seed
+    )
+    rng = np.random.default_rng(seed)
+    val_episodes = rng.permutation(episodes)[: max(1, round(cfg.val_fraction * episodes))]
+    is_val = np.isin(data["episode"], val_episodes)
+    data["train_index"] = np.nonzero(~is_val)[0].astype(np.int32)
+    data["val_index"] = np.nonzero(is_val)[0].astype(np.int32)
+    return data
+
+
+def batch_of(data: dict, index: np.ndarray) -> dict:
+    """A training batch (floats, unpaired F/T and proprio gathered) for sample indices."""
+    partner = data["unpaired_index"][index]
+    return {
+        "rgb": data["rgb"][index].astype(np.float32) / 255.0,
+        "depth": data["depth"][index],
+        "ft": data["ft"][index],
+        "proprio": data["proprio"][index],
+        "action": data["action"][index],
+        "flow": data["flow"][index],
+        "flow_mask": data["flow_mask"][index].astype(np.float32),
+        "contact_next": data["contact_next"][index],
+        "ee_next": data["ee_next"][index],
+        "unpaired_ft": data["ft"][partner],
+        "unpaired_proprio": data["proprio"][partner],
+    }

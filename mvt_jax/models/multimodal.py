@@ -1,0 +1,251 @@
+"""Lee et al.'s multimodal representation of vision and touch, in Flax.
+
+Encoders for RGB, depth, F/T (causal 1-D convolutions over the last 32 readings) and
+proprioception each give a Gaussian expert over z; a product of experts with a N(0, I) prior
+expert fuses them (precision-weighted); z is drawn by reparameterisation. An action encoder joins
+z into the action-conditioned feature that the contact and next-pose heads read; a pairing head
+reads z; a FlowNet-style decoder with skip connections from the RGB encoder predicts the optical
+flow t -> t+1 and its mask at a quarter of the input size, upsampled to the input size.
+Layer sizes follow REFERENCE.md section A (the released code); LeakyReLU(0.1) throughout.
+
+Ablations are config fields: any modality off (its expert is left out of the product),
+`fusion="deterministic"` (concatenated features -> MLP -> z, no KL).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from mvt_jax.config import require
+
+MODALITIES = ("rgb", "depth", "ft", "proprio")
+_VAR_FLOOR = 1e-8
+
+
+def _act(x):
+    return nn.leaky_relu(x, 0.1)
+
+
+@dataclasses.dataclass(frozen=True)
+class MultimodalConfig:
+    image_size: int = 64  # the paper's 128 is the `paper` preset
+    latent_dim: int = 128
+    modalities: tuple[str, ...] = MODALITIES
+    fusion: Literal["poe", "deterministic"] = "poe"
+    action_dim: int = 4
+    ft_window: int = 32
+
+    def validate(self) -> None:
+        # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
+        require(self.image_size in (64, 128), "model.image_size must be 64 or 128")
+        require(self.latent_dim >= 1, "model.latent_dim must be >= 1")
+        unknown = [m for m in self.modalities if m not in MODALITIES]
+        require(not unknown, f"unknown modalities {unknown}; choose from {MODALITIES}")
+        require(len(self.modalities) >= 1, "model.modalities needs at least one modality")
+        require(self.fusion in ("poe", "deterministic"), "model.fusion: poe|deterministic")
+        require(self.ft_window == 32, "the F/T encoder's five stride-2 convs expect 32 readings")
+
+
+class ImageEncoder(nn.Module):
+    """[B, H, W, C] -> (features [B, 2z], skip maps at strides 2 .. 64)."""
+
+    features: tuple[int, ...]
+    kernels: tuple[int, ...]
+    out_dim: int
+
+    @nn.compact
+    def __call__(self, x):
+        skips = []
+        for i, (width, k) in enumerate(zip(self.features, self.kernels, strict=True)):
+            x = _act(nn.Conv(width, (k, k), strides=2, padding="SAME", name=f"conv{i}")(x))
+            skips.append(x)
+        x = x.reshape(x.shape[0], -1)
+        return nn.Dense(self.out_dim, name="out")(x), skips
+
+
+class CausalConv1D(nn.Module):
+    """Kernel-2, stride-2 convolution padded on the left only: output t sees inputs <= 2t."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):  # [B, T, C] -> [B, T / 2, features]
+        return nn.Conv(self.features, (2,), strides=2, padding=((1, 0),))(x)
+
+
+class FTEncoder(nn.Module):
+    out_dim: int
+
+    @nn.compact
+    def __call__(self, ft):  # [B, 32, 6]
+        x = jnp.tanh(ft)  # the released code squashes raw wrenches
+        for i, width in enumerate((16, 32, 64, 128, 256)):
+            x = _act(CausalConv1D(width, name=f"conv{i}")(x))
+        return nn.Dense(self.out_dim, name="out")(x.reshape(x.shape[0], -1))
+
+
+class MLP(nn.Module):
+    widths: tuple[int, ...]
+    out_dim: int | None = None
+
+    @nn.compact
+    def __call__(self, x):
+        for i, width in enumerate(self.widths):
+            x = _act(nn.Dense(width, name=f"dense{i}")(x))
+        if self.out_dim is not None:
+            x = nn.Dense(self.out_dim, name="out")(x)
+        return x
+
+
+def product_of_experts(means: jax.Array, variances: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Gaussian product of experts [E, B, Z] plus a N(0, I) prior expert -> (mean, variance)."""
+    precision = 1.0 / variances
+    total = 1.0 + jnp.sum(precision, axis=0)  # the prior expert adds precision 1, mean 0
+    variance = 1.0 / total
+    return variance * jnp.sum(means * precision, axis=0), variance
+
+
+class FlowDecoder(nn.Module):
+    """FlowNet-style: from the action-conditioned feature up to 1/4 of the input size, with skip
+    connections from the RGB encoder at each scale; flow (2) and mask logit (1), then upsampled."""
+
+    image_size: int
+
+    @nn.compact
+    def __call__(self, feature, skips):
+        deepest = skips[-1]  # stride 64: 1x1 at 64 px, 2x2 at 128 px
+        b, h, w, _ = deepest.shape
+        x = nn.Dense(h * w * 64, name="seed")(feature).reshape(b, h, w, 64)
+        # Up from stride 64 to stride 4, joining the encoder's maps of the same size.
+        for level, skip in enumerate(reversed(skips[1:-1])):  # strides 32, 16, 8, 4
+            width = 64 // (2 ** (level // 2))
+            x = _act(nn.ConvTranspose(width, (4, 4), strides=(2, 2), name=f"up{level}")(x))
+            x = jnp.concatenate([x, skip], axis=-1)
+        out = nn.Conv(3, (3, 3), padding="SAME", name="predict")(x)
+        size = self.image_size
+        out = jax.image.resize(out, (b, size, size, 3), method="bilinear")
+        return out[..., :2], out[..., 2]
+
+
+class MultimodalModel(nn.Module):
+    config: MultimodalConfig
+
+    def setup(self):
+        cfg = self.config
+        two_z = 2 * cfg.latent_dim
+        if "rgb" in cfg.modalities:  # the flow decoder reads its skip maps: no RGB, no flow head
+            self.rgb = ImageEncoder((16, 32, 64, 64, 128, 128), (7, 5, 5, 3, 3, 3), two_z)
+            self.flow = FlowDecoder(cfg.image_size)
+        if "depth" in cfg.modalities:
+            self.depth = ImageEncoder((32, 64, 64, 64, 128, 128), (3, 3, 4, 3, 3, 3), two_z)
+        if "ft" in cfg.modalities:
+            self.ft = FTEncoder(two_z)
+        if "proprio" in cfg.modalities:
+            self.proprio = MLP((32, 64, 128), two_z)
+        if cfg.fusion == "deterministic":
+            self.fuse = MLP((256,), cfg.latent_dim)
+        self.action = MLP((32, 32))
+        self.joint = MLP((128, 128))
+        self.pairing = nn.Dense(1)
+        self.contact = nn.Dense(1)
+        self.ee = MLP((64, 32), 4)
+
+    def encode(self, batch, rng, ft=None, proprio=None):
+        """-> (z, mean, variance, rgb skips). ft / proprio override the batch's (pairing)."""
+        cfg = self.config
+        feats, skips = {}, None
+        if "rgb" in cfg.modalities:
+            feats["rgb"], skips = self.rgb(batch["rgb"])
+        if "depth" in cfg.modalities:
+            feats["depth"] = self.depth(batch["depth"])[0]
+        if "ft" in cfg.modalities:
+            feats["ft"] = self.ft(batch["ft"] if ft is None else ft)
+        if "proprio" in cfg.modalities:
+            feats["proprio"] = self.proprio(batch["proprio"] if proprio is None else proprio)
+        if cfg.fusion == "deterministic":
+            z = self.fuse(jnp.concatenate([feats[m] for m in cfg.modalities], axis=-1))
+            return z, z, jnp.zeros_like(z), skips
+        stacked = jnp.stack([feats[m] for m in cfg.modalities])  # [E, B, 2z]
+        means, raw = jnp.split(stacked, 2, axis=-1)
+        mean, variance = product_of_experts(means, nn.softplus(raw) + _VAR_FLOOR)
+        z = mean if rng is None else mean + jnp.sqrt(variance) * jax.random.normal(rng, mean.shape)
+        return z, mean, variance, skips
+
+    def __call__(self, batch, rng=None):
+        """Heads for a batch. rng None: z is the posterior mean (evaluation, frozen policy)."""
+        k_paired, k_unpaired = (None, None) if rng is None else jax.random.split(rng)
+        z, mean, variance, skips = self.encode(batch, k_paired)
+        feature = self.joint(jnp.concatenate([z, self.action(batch["action"])], axis=-1))
+        out = {
+            "z": z,
+            "mean": mean,
+            "variance": variance,
+            "paired_logit": self.pairing(z)[:, 0],
+            "contact_logit": self.contact(feature)[:, 0],
+            "ee_next": self.ee(feature),
+        }
+        if "rgb" in self.config.modalities:
+            out["flow"], out["flow_mask_logit"] = self.flow(feature, skips)
+        if "unpaired_ft" in batch:
+            z_u = self.encode(batch, k_unpaired, batch["unpaired_ft"], batch["unpaired_proprio"])[0]
+            out["unpaired_logit"] = self.pairing(z_u)[:, 0]
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    """The released code's weights (REFERENCE.md section A)."""
+
+    flow: float = 10.0
+    flow_mask: float = 1.0
+    contact: float = 1.0
+    paired: float = 0.5
+    unpaired: float = 0.5
+    ee: float = 1.0
+    kl: float = 0.05
+
+
+def _bce(logits, labels):
+    return jnp.mean(optax.sigmoid_binary_cross_entropy(logits, labels))
+
+
+def representation_loss(model: MultimodalModel, weights: LossWeights):
+    """loss(params, batch, rng) -> (scalar, metrics) for the self-supervised objectives.
+
+    batch: rgb [B, H, W, 3], depth [B, H, W, 1], ft [B, 32, 6], proprio [B, 8], action [B, 4],
+    flow [B, H, W, 2], flow_mask [B, H, W], contact_next [B], ee_next [B, 4], and for pairing
+    unpaired_ft / unpaired_proprio from moments whose tip is >= 6 cm away.
+    """
+    cfg = model.config
+
+    def loss(params, batch, rng):
+        out = model.apply({"params": params}, batch, rng)
+        terms = {
+            "contact": _bce(out["contact_logit"], batch["contact_next"]),
+            "paired": _bce(out["paired_logit"], jnp.ones_like(out["paired_logit"])),
+            "ee": jnp.mean(jnp.square(out["ee_next"] - batch["ee_next"])),
+        }
+        if "unpaired_logit" in out:
+            terms["unpaired"] = _bce(out["unpaired_logit"], jnp.zeros_like(out["unpaired_logit"]))
+        if "flow" in out:
+            mask = batch["flow_mask"]
+            epe = jnp.linalg.norm(out["flow"] - batch["flow"], axis=-1)
+            terms["flow"] = jnp.sum(epe * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+            terms["flow_mask"] = _bce(out["flow_mask_logit"], mask)
+        if cfg.fusion == "poe":
+            var = out["variance"]
+            kl = 0.5 * (var + jnp.square(out["mean"]) - 1.0 - jnp.log(var))
+            terms["kl"] = jnp.mean(jnp.sum(kl, axis=-1))
+        total = sum(getattr(weights, name) * value for name, value in terms.items())
+        metrics = {f"loss/{k}": v for k, v in terms.items()}
+        probs = jax.nn.sigmoid(out["contact_logit"])
+        metrics["contact_accuracy"] = jnp.mean((probs > 0.5) == (batch["contact_next"] > 0.5))
+        return total, metrics
+
+    return loss

@@ -1,0 +1,133 @@
+"""Peg datasets (collection, labels, pairing partners, split) and Lee et al.'s model and loss."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from envs.peg_insertion import PegConfig, PegInsertion
+from mvt_jax.data.peg import PegDataConfig, batch_of, collect, unpaired_partners
+from mvt_jax.models.multimodal import (
+    LossWeights,
+    MultimodalConfig,
+    MultimodalModel,
+    product_of_experts,
+    representation_loss,
+)
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def peg_data():
+    env = PegInsertion(PegConfig(image_size=SIZE))
+    cfg = PegDataConfig(num_episodes=4, episode_length=8, parallel_episodes=4, val_fraction=0.25)
+    return collect(env, cfg, seed=0, progress=False)
+
+
+def test_collected_samples_have_labels_and_episode_split(peg_data):
+    n = 4 * 8
+    assert peg_data["rgb"].shape == (n, SIZE, SIZE, 3) and peg_data["rgb"].dtype == np.uint8
+    assert peg_data["depth"].shape == (n, SIZE, SIZE, 1)
+    assert peg_data["ft"].shape == (n, 32, 6) and peg_data["proprio"].shape == (n, 8)
+    assert peg_data["flow"].shape == (n, SIZE, SIZE, 2)
+    assert peg_data["flow_mask"].shape == (n, SIZE, SIZE)
+    for key in ("depth", "ft", "proprio", "flow", "ee_next", "action"):
+        assert np.all(np.isfinite(peg_data[key])), key
+    # Labels describe t -> t+1: the next tip pose is the following sample's proprio in-episode.
+    same_episode = peg_data["episode"][1:] == peg_data["episode"][:-1]
+    np.testing.assert_allclose(
+        peg_data["ee_next"][:-1][same_episode, :3],
+        peg_data["proprio"][1:][same_episode, :3],
+        atol=1e-6,
+    )
+    train, val = peg_data["train_index"], peg_data["val_index"]
+    assert len(np.intersect1d(peg_data["episode"][train], peg_data["episode"][val])) == 0
+    assert len(train) + len(val) == n and len(val) == 8
+    assert np.abs(peg_data["flow"]).max() > 0.1  # things move
+
+
+def test_unpaired_partners_are_far_when_possible():
+    rng = np.random.default_rng(0)
+    tips = rng.uniform(-0.1, 0.1, (200, 3))
+    partner = unpaired_partners(tips, 0.06, 32, seed=1)
+    dist = np.linalg.norm(tips[partner] - tips, axis=1)
+    assert (dist >= 0.06).mean() > 0.99
+    # All at one point: no partner qualifies, the farthest candidate is taken (no crash).
+    same = unpaired_partners(np.zeros((10, 3)), 0.06, 4, seed=1)
+    assert same.shape == (10,)
+
+
+def test_product_of_experts_hand_computed():
+    means = jnp.array([[[1.0]], [[3.0]]])  # two experts, batch 1, z 1
+    variances = jnp.array([[[1.0]], [[0.5]]])
+    mean, var = product_of_experts(means, variances)
+    # Precisions 1 (prior, mean 0) + 1 + 2 = 4; mean (0 + 1 * 1 + 2 * 3) / 4.
+    np.testing.assert_allclose(var, 0.25)
+    np.testing.assert_allclose(mean, 7.0 / 4.0)
+
+
+def test_ft_encoder_is_causal():
+    from mvt_jax.models.multimodal import CausalConv1D
+
+    conv = CausalConv1D(4)
+    x = jax.random.normal(jax.random.PRNGKey(0), (1, 32, 6))
+    params = conv.init(jax.random.PRNGKey(1), x)
+    y = conv.apply(params, x)
+    assert y.shape == (1, 16, 4)
+    # Changing readings after 2t leaves outputs 0..t unchanged.
+    y2 = conv.apply(params, x.at[:, 11:].set(5.0))
+    np.testing.assert_allclose(y[:, :6], y2[:, :6], atol=1e-6)
+    assert not np.allclose(y[:, 6:], y2[:, 6:])
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        MultimodalConfig(),
+        MultimodalConfig(modalities=("depth", "ft", "proprio")),
+        MultimodalConfig(fusion="deterministic"),
+    ],
+    ids=["full", "no-rgb", "deterministic"],
+)
+def test_model_outputs_and_ablations(peg_data, cfg):
+    model = MultimodalModel(cfg)
+    batch = jax.tree.map(jnp.asarray, batch_of(peg_data, np.arange(3)))
+    params = model.init(jax.random.PRNGKey(0), batch, jax.random.PRNGKey(1))["params"]
+    out = model.apply({"params": params}, batch, jax.random.PRNGKey(2))
+    assert out["z"].shape == (3, cfg.latent_dim)
+    assert out["contact_logit"].shape == (3,) and out["ee_next"].shape == (3, 4)
+    assert ("flow" in out) == ("rgb" in cfg.modalities)
+    loss, metrics = representation_loss(model, LossWeights())(params, batch, jax.random.PRNGKey(3))
+    assert np.isfinite(float(loss))
+    assert ("loss/kl" in metrics) == (cfg.fusion == "poe")
+    # The frozen encoder (rng None) is deterministic.
+    a = model.apply({"params": params}, batch)["z"]
+    b = model.apply({"params": params}, batch)["z"]
+    np.testing.assert_array_equal(a, b)
+
+
+def test_representation_learns_on_a_small_batch(peg_data):
+    cfg = MultimodalConfig()
+    model = MultimodalModel(cfg)
+    batch = jax.tree.map(jnp.asarray, batch_of(peg_data, peg_data["train_index"][:8]))
+    params = model.init(jax.random.PRNGKey(0), batch, jax.random.PRNGKey(1))["params"]
+    loss_fn = representation_loss(model, LossWeights())
+    opt = optax.adam(1e-3)
+
+    @jax.jit
+    def step(params, opt_state, key):
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, key)
+        updates, opt_state = opt.update(grads, opt_state)
+        return optax.apply_updates(params, updates), opt_state, loss, metrics
+
+    opt_state = opt.init(params)
+    losses = []
+    for i in range(30):
+        params, opt_state, loss, metrics = step(params, opt_state, jax.random.PRNGKey(i))
+        losses.append(float(loss))
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
+    assert float(metrics["loss/ee"]) < 0.05
