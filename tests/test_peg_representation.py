@@ -131,3 +131,22 @@ def test_representation_learns_on_a_small_batch(peg_data):
         losses.append(float(loss))
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
     assert float(metrics["loss/ee"]) < 0.05
+
+
+def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, tmp_path):
+    from mvt_jax.peg_representation import RepresentationConfig, auroc, load_representation, train
+
+    cfg = RepresentationConfig(batch_size=8, epochs=2, learning_rate=1e-3)
+    records = []
+    params, history = train(peg_data, cfg, tmp_path / "rep", log=records.append)
+    assert len(history) == 2 and records == history
+    last = history[-1]
+    for key in ("val/loss", "val/contact_accuracy", "val/pairing_accuracy", "val/ee_mse",
+                "val/flow_epe", "val/flow_epe_zero_baseline", "train/loss/flow", "samples_per_s"):
+        assert np.isfinite(last[key]), key
+    assert last["val/flow_epe_zero_baseline"] > 0
+    best = min(range(2), key=lambda i: history[i]["val/loss"])
+    model, loaded, meta = load_representation(tmp_path / "rep")
+    assert meta["epoch"] == best
+    jax.tree.map(np.testing.assert_array_equal, loaded, params)
+    np.testing.assert_allclose(auroc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1])), 0.75)

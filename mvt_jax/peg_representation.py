@@ -1,0 +1,231 @@
+"""Training Lee et al.'s representation on a collected peg dataset, and reading it back frozen.
+
+    data = mvt_jax.data.peg.collect(env, PegDataConfig(), seed=0)
+    params, history = train(data, RepresentationConfig(), folder, log=print)
+
+The dataset stays on device; each step gathers its mini-batch (and the pairing partners' F/T and
+proprio) by index. Epochs are a jitted lax.scan on accelerators and a loop over one jitted step
+on CPU (pretrain.make_epoch, for the reason given there). After each epoch the held-out episodes
+are scored: flow end-point error (masked) beside the zero-flow baseline, contact accuracy and
+AUROC, pairing accuracy (paired and unpaired samples), next-pose MSE. The parameters of the best
+validation loss are kept as an orbax checkpoint with a JSON description (`load_representation`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from tqdm import tqdm
+
+from mvt_jax import config as config_lib
+from mvt_jax.config import require
+from mvt_jax.data.peg import batch_of
+from mvt_jax.models.multimodal import (
+    LossWeights,
+    MultimodalConfig,
+    MultimodalModel,
+    representation_loss,
+)
+from mvt_jax.pretrain import TrainState, make_epoch, padded_batches, shuffled_batches
+
+_KEYS = ("rgb", "depth", "ft", "proprio", "action", "flow", "flow_mask", "contact_next", "ee_next")
+
+
+@dataclasses.dataclass(frozen=True)
+class RepresentationConfig:
+    model: MultimodalConfig = dataclasses.field(default_factory=MultimodalConfig)
+    weights: LossWeights = dataclasses.field(default_factory=LossWeights)
+    learning_rate: float = 1e-4  # the released code's Adam
+    batch_size: int = 64
+    epochs: int = 20
+    seed: int = 0
+
+    def validate(self) -> None:
+        self.model.validate()
+        require(self.learning_rate > 0, "representation.learning_rate must be > 0")
+        require(self.batch_size >= 1, "representation.batch_size must be >= 1")
+        require(self.epochs >= 1, "representation.epochs must be >= 1")
+
+
+def _device_batch(data, index):
+    """batch_of on device arrays: gather by index, unpaired partners included."""
+    partner = data["unpaired_index"][index]
+    batch = {k: data[k][index] for k in _KEYS}
+    batch["rgb"] = batch["rgb"].astype(jnp.float32) / 255.0
+    batch["flow_mask"] = batch["flow_mask"].astype(jnp.float32)
+    batch["unpaired_ft"] = data["ft"][partner]
+    batch["unpaired_proprio"] = data["proprio"][partner]
+    return batch
+
+
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve (rank form); nan when only one class is present."""
+    labels = labels > 0.5
+    positives, negatives = labels.sum(), (~labels).sum()
+    if positives == 0 or negatives == 0:
+        return float("nan")
+    ranks = np.empty(len(scores))
+    ranks[np.argsort(scores, kind="stable")] = np.arange(1, len(scores) + 1)
+    return float((ranks[labels].sum() - positives * (positives + 1) / 2) / (positives * negatives))
+
+
+def make_evaluate(model: MultimodalModel):
+    """(params, data, index [B]) -> per-sample validation outputs (jitted, deterministic z)."""
+
+    @jax.jit
+    def evaluate(params, data, index):
+        batch = _device_batch(data, index)
+        out = model.apply({"params": params}, batch)
+        result = {
+            "contact_logit": out["contact_logit"],
+            "contact_label": batch["contact_next"],
+            "paired_logit": out["paired_logit"],
+            "unpaired_logit": model.apply(
+                {"params": params},
+                {**batch, "ft": batch["unpaired_ft"], "proprio": batch["unpaired_proprio"]},
+            )["paired_logit"],
+            "ee_se": jnp.mean(jnp.square(out["ee_next"] - batch["ee_next"]), axis=-1),
+        }
+        if "flow" in out:
+            mask = batch["flow_mask"]
+            epe = jnp.linalg.norm(out["flow"] - batch["flow"], axis=-1)
+            zero = jnp.linalg.norm(batch["flow"], axis=-1)
+            result.update(
+                flow_epe_sum=jnp.sum(epe * mask, axis=(1, 2)),
+                flow_zero_sum=jnp.sum(zero * mask, axis=(1, 2)),
+                flow_pixels=jnp.sum(mask, axis=(1, 2)),
+            )
+        return result
+
+    return evaluate
+
+
+def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: int) -> dict:
+    batches, mask = padded_batches(index, batch_size)
+    parts = [jax.device_get(evaluate(params, data, b)) for b in batches]
+    keep = mask.reshape(-1) > 0
+    out = {k: np.concatenate([p[k] for p in parts])[keep] for k in parts[0]}
+    contact = out["contact_label"] > 0.5
+    metrics = {
+        "contact_accuracy": float(np.mean((out["contact_logit"] > 0) == contact)),
+        "contact_auroc": auroc(out["contact_logit"], out["contact_label"]),
+        "pairing_accuracy": float(
+            np.mean(np.concatenate([out["paired_logit"] > 0, out["unpaired_logit"] <= 0]))
+        ),
+        "ee_mse": float(np.mean(out["ee_se"])),
+    }
+    if "flow_pixels" in out:
+        pixels = max(out["flow_pixels"].sum(), 1.0)
+        metrics["flow_epe"] = float(out["flow_epe_sum"].sum() / pixels)
+        metrics["flow_epe_zero_baseline"] = float(out["flow_zero_sum"].sum() / pixels)
+    return metrics
+
+
+def train(
+    data: dict,
+    cfg: RepresentationConfig,
+    folder: Path,
+    log: Callable[[dict], None] = lambda record: None,
+):
+    """Trains on data['train_index'], keeps the best validation-loss params in folder."""
+    cfg.validate()
+    train_index, val_index = data["train_index"], data["val_index"]
+    if len(train_index) < cfg.batch_size:
+        raise ValueError(
+            f"{len(train_index)} training samples, fewer than one batch of {cfg.batch_size}"
+        )
+    size = data["rgb"].shape[1]
+    require(
+        size == cfg.model.image_size,
+        f"images are {size} px, model.image_size is {cfg.model.image_size}",
+    )
+    model = MultimodalModel(cfg.model)
+    on_device = {k: jnp.asarray(data[k]) for k in (*_KEYS, "unpaired_index")}
+    key = jax.random.PRNGKey(cfg.seed)
+    sample = jax.tree.map(jnp.asarray, batch_of(data, train_index[:2]))
+    params = model.init(key, sample, key)["params"]
+    loss_fn = representation_loss(model, cfg.weights)
+    optimizer = optax.adam(cfg.learning_rate)
+
+    def step(state: TrainState, data, _unused, index):
+        rng, step_rng = jax.random.split(state.rng)
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(
+            state.params, _device_batch(data, index), step_rng
+        )
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        return TrainState(
+            optax.apply_updates(state.params, updates), opt_state, state.step + 1, rng
+        ), metrics
+
+    epoch_fn = make_epoch(loss_fn, optimizer, step=step)
+    evaluate = make_evaluate(model)
+    val_loss = jax.jit(
+        lambda p, idx: loss_fn(p, _device_batch(on_device, idx), jax.random.PRNGKey(0))[0]
+    )
+    state = TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), key)
+    rng = np.random.default_rng(cfg.seed)
+    best, history = np.inf, []
+    folder = Path(folder).resolve()
+    for epoch in tqdm(range(cfg.epochs), desc="representation", unit="epoch", leave=False):
+        start = time.perf_counter()
+        batches = shuffled_batches(rng, train_index, cfg.batch_size)
+        state, train_metrics = epoch_fn(state, on_device, None, batches)
+        val_batches, _ = padded_batches(val_index, cfg.batch_size)
+        record = {
+            "epoch": epoch,
+            "seconds": time.perf_counter() - start,
+            "samples_per_s": batches.size / (time.perf_counter() - start),
+            **{f"train/{k}": float(v) for k, v in jax.device_get(train_metrics).items()},
+            "val/loss": float(np.mean([val_loss(state.params, b) for b in val_batches])),
+            **{
+                f"val/{k}": v
+                for k, v in validation_metrics(
+                    evaluate, state.params, on_device, val_index, cfg.batch_size
+                ).items()
+            },
+        }
+        history.append(record)
+        log(record)
+        if record["val/loss"] < best:
+            best = record["val/loss"]
+            save_representation(folder, cfg, state.params, {"epoch": epoch, **record})
+    return load_representation(folder)[1], history
+
+
+def save_representation(folder: Path, cfg: RepresentationConfig, params, extra: dict) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    checkpointer = ocp.StandardCheckpointer()
+    checkpointer.save(folder / "params", params, force=True)
+    checkpointer.wait_until_finished()
+    meta = {"representation": config_lib.to_dict(cfg), **extra}
+    (folder / "model.json").write_text(json.dumps(meta, indent=2))
+
+
+def load_representation(folder: str | Path):
+    """(MultimodalModel, params, metadata) of a saved representation."""
+    folder = Path(folder).resolve()
+    if not (folder / "model.json").exists():
+        raise ValueError(f"{folder} is not a representation checkpoint (no model.json)")
+    meta = json.loads((folder / "model.json").read_text())
+    cfg = config_lib.from_dict(RepresentationConfig, meta["representation"])
+    model = MultimodalModel(cfg.model)
+    size = cfg.model.image_size
+    sample = {
+        "rgb": jnp.zeros((1, size, size, 3)),
+        "depth": jnp.zeros((1, size, size, 1)),
+        "ft": jnp.zeros((1, cfg.model.ft_window, 6)),
+        "proprio": jnp.zeros((1, 8)),
+        "action": jnp.zeros((1, cfg.model.action_dim)),
+    }
+    target = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), sample)["params"])
+    params = ocp.StandardCheckpointer().restore(folder / "params", target)
+    return model, params, meta
