@@ -6,9 +6,10 @@
 The dataset stays on device; each step gathers its mini-batch (and the pairing partners' F/T and
 proprio) by index. Epochs are a jitted lax.scan on accelerators and a loop over one jitted step
 on CPU (pretrain.make_epoch, for the reason given there). After each epoch the held-out episodes
-are scored: flow end-point error (masked) beside the zero-flow baseline, contact accuracy and
-AUROC, pairing accuracy (paired and unpaired samples), next-pose MSE. The parameters of the best
-validation loss are kept as an orbax checkpoint with a JSON description (`load_representation`).
+are scored: flow end-point error on the moving pixels beside the zero-flow baseline, contact
+accuracy and AUROC, pairing accuracy (paired and unpaired samples), next-pose MSE. The
+parameters of the best validation loss are kept as an orbax checkpoint with a JSON description
+(`load_representation`).
 """
 
 from __future__ import annotations
@@ -26,13 +27,15 @@ import optax
 import orbax.checkpoint as ocp
 from tqdm import tqdm
 
+from envs.peg_insertion import PegConfig, PegInsertion
 from mvt_jax import config as config_lib
 from mvt_jax.config import require
-from mvt_jax.data.peg import batch_of
+from mvt_jax.data.peg import PegDataConfig, batch_of, collect
 from mvt_jax.models.multimodal import (
     LossWeights,
     MultimodalConfig,
     MultimodalModel,
+    moving_mask,
     representation_loss,
 )
 from mvt_jax.pretrain import TrainState, make_epoch, padded_batches, shuffled_batches
@@ -96,13 +99,15 @@ def make_evaluate(model: MultimodalModel):
             "ee_se": jnp.mean(jnp.square(out["ee_next"] - batch["ee_next"]), axis=-1),
         }
         if "flow" in out:
-            mask = batch["flow_mask"]
+            # Scored on the moving pixels: on the visible ones the static table and hole
+            # dominate and predicting zero flow is already near perfect.
+            moving = moving_mask(batch)
             epe = jnp.linalg.norm(out["flow"] - batch["flow"], axis=-1)
             zero = jnp.linalg.norm(batch["flow"], axis=-1)
             result.update(
-                flow_epe_sum=jnp.sum(epe * mask, axis=(1, 2)),
-                flow_zero_sum=jnp.sum(zero * mask, axis=(1, 2)),
-                flow_pixels=jnp.sum(mask, axis=(1, 2)),
+                flow_epe_sum=jnp.sum(epe * moving, axis=(1, 2)),
+                flow_zero_sum=jnp.sum(zero * moving, axis=(1, 2)),
+                flow_pixels=jnp.sum(moving, axis=(1, 2)),
             )
         return result
 
@@ -229,3 +234,53 @@ def load_representation(folder: str | Path):
     target = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), sample)["params"])
     params = ocp.StandardCheckpointer().restore(folder / "params", target)
     return model, params, meta
+
+
+@dataclasses.dataclass(frozen=True)
+class PegRepresentationRun:
+    """One command's worth: collect a peg dataset, train the representation on it."""
+
+    env: PegConfig = dataclasses.field(default_factory=PegConfig)
+    data: PegDataConfig = dataclasses.field(default_factory=PegDataConfig)
+    representation: RepresentationConfig = dataclasses.field(default_factory=RepresentationConfig)
+    folder: str = "runs/peg-representation"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m mvt_jax.peg_representation [--config.data.num_episodes=256 ...]"""
+    from mvt_jax import cli
+
+    args = cli.parse(argv, main.__doc__, presets=["default"], default_preset="default")
+    run = config_lib.apply_overrides(PegRepresentationRun(), args.overrides)
+    run.data.validate()
+    run.representation.validate()
+    require(
+        run.env.image_size == run.representation.model.image_size,
+        "env.image_size and representation.model.image_size must match",
+    )
+    folder = Path(run.folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "config.json").write_text(json.dumps(config_lib.to_dict(run), indent=2))
+    data = collect(PegInsertion(run.env), run.data, seed=run.representation.seed)
+    with (folder / "metrics.jsonl").open("a") as metrics:
+
+        def log(record):
+            metrics.write(json.dumps(record) + "\n")
+            metrics.flush()
+
+        _, history = train(data, run.representation, folder / "checkpoint", log=log)
+    best = min(history, key=lambda r: r["val/loss"])
+    keys = (
+        "val/contact_auroc",
+        "val/contact_accuracy",
+        "val/pairing_accuracy",
+        "val/ee_mse",
+        "val/flow_epe",
+        "val/flow_epe_zero_baseline",
+    )
+    print(json.dumps({"best_epoch": best["epoch"], **{k: best.get(k) for k in keys}}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -141,8 +141,16 @@ def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, tmp_path
     params, history = train(peg_data, cfg, tmp_path / "rep", log=records.append)
     assert len(history) == 2 and records == history
     last = history[-1]
-    for key in ("val/loss", "val/contact_accuracy", "val/pairing_accuracy", "val/ee_mse",
-                "val/flow_epe", "val/flow_epe_zero_baseline", "train/loss/flow", "samples_per_s"):
+    for key in (
+        "val/loss",
+        "val/contact_accuracy",
+        "val/pairing_accuracy",
+        "val/ee_mse",
+        "val/flow_epe",
+        "val/flow_epe_zero_baseline",
+        "train/loss/flow",
+        "samples_per_s",
+    ):
         assert np.isfinite(last[key]), key
     assert last["val/flow_epe_zero_baseline"] > 0
     best = min(range(2), key=lambda i: history[i]["val/loss"])

@@ -211,6 +211,15 @@ class LossWeights:
     kl: float = 0.05
 
 
+MOVING_FLOW = 0.01  # px: a visible pixel whose flow exceeds this counts as moving
+
+
+def moving_mask(batch) -> jax.Array:
+    """The released code's mask target, 1 where the flow is not zero (visible pixels only)."""
+    speed = jnp.linalg.norm(batch["flow"], axis=-1)
+    return batch["flow_mask"] * (speed > MOVING_FLOW).astype(jnp.float32)
+
+
 def _bce(logits, labels):
     return jnp.mean(optax.sigmoid_binary_cross_entropy(logits, labels))
 
@@ -219,8 +228,8 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
     """loss(params, batch, rng) -> (scalar, metrics) for the self-supervised objectives.
 
     batch: rgb [B, H, W, 3], depth [B, H, W, 1], ft [B, 32, 6], proprio [B, 8], action [B, 4],
-    flow [B, H, W, 2], flow_mask [B, H, W], contact_next [B], ee_next [B, 4], and for pairing
-    unpaired_ft / unpaired_proprio from moments whose tip is >= 6 cm away.
+    flow [B, H, W, 2], flow_mask [B, H, W] (visibility), contact_next [B], ee_next [B, 4], and
+    for pairing unpaired_ft / unpaired_proprio from moments whose tip is >= 6 cm away.
     """
     cfg = model.config
 
@@ -234,10 +243,10 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
         if "unpaired_logit" in out:
             terms["unpaired"] = _bce(out["unpaired_logit"], jnp.zeros_like(out["unpaired_logit"]))
         if "flow" in out:
-            mask = batch["flow_mask"]
+            visible = batch["flow_mask"]
             epe = jnp.linalg.norm(out["flow"] - batch["flow"], axis=-1)
-            terms["flow"] = jnp.sum(epe * mask) / jnp.maximum(jnp.sum(mask), 1.0)
-            terms["flow_mask"] = _bce(out["flow_mask_logit"], mask)
+            terms["flow"] = jnp.sum(epe * visible) / jnp.maximum(jnp.sum(visible), 1.0)
+            terms["flow_mask"] = _bce(out["flow_mask_logit"], moving_mask(batch))
         if cfg.fusion == "poe":
             var = out["variance"]
             kl = 0.5 * (var + jnp.square(out["mean"]) - 1.0 - jnp.log(var))
