@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from envs.peg_insertion import PegConfig, PegInsertion
 from mvt_jax import config as config_lib
+from mvt_jax import sharding
 from mvt_jax.config import require
 from mvt_jax.data.peg import PegDataConfig, batch_of, collect
 from mvt_jax.models.multimodal import (
@@ -153,6 +154,8 @@ def train(
         size == cfg.model.image_size,
         f"images are {size} px, model.image_size is {cfg.model.image_size}",
     )
+    mesh = sharding.data_mesh()  # data parallel over all local devices (one: no-op)
+    sharding.check_batch(cfg.batch_size, mesh, "representation.batch_size")
     model = MultimodalModel(cfg.model)
     on_device = {k: jnp.asarray(data[k]) for k in (*_KEYS, "unpaired_index")}
     key = jax.random.PRNGKey(cfg.seed)
@@ -163,9 +166,8 @@ def train(
 
     def step(state: TrainState, data, _unused, index):
         rng, step_rng = jax.random.split(state.rng)
-        grads, metrics = jax.grad(loss_fn, has_aux=True)(
-            state.params, _device_batch(data, index), step_rng
-        )
+        batch = sharding.split_batch(_device_batch(data, index), mesh)
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, batch, step_rng)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         return TrainState(
             optax.apply_updates(state.params, updates), opt_state, state.step + 1, rng
@@ -176,7 +178,9 @@ def train(
     val_loss = jax.jit(
         lambda p, idx: loss_fn(p, _device_batch(on_device, idx), jax.random.PRNGKey(0))[0]
     )
-    state = TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), key)
+    state = sharding.replicate(
+        TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), key), mesh
+    )
     rng = np.random.default_rng(cfg.seed)
     best, history = np.inf, []
     folder = Path(folder).resolve()

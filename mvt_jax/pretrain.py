@@ -21,6 +21,8 @@ import optax
 from flax import struct
 from tqdm import tqdm
 
+from mvt_jax import sharding
+
 TermsFn = Callable[[Any, jax.Array, jax.Array, jax.Array, bool], dict[str, jax.Array]]
 
 
@@ -79,14 +81,18 @@ def make_loss(terms_fn: TermsFn, weights: Mapping[str, float], l2: float, regula
     return loss
 
 
-def make_step(loss_fn, optimizer):
+def make_step(loss_fn, optimizer, mesh=None):
     """(state, images [N,...] uint8, targets [N], index [B] int32) -> (state, metrics): one
-    optimiser step on the mini-batch gathered by index (the data stay on device)."""
+    optimiser step on the mini-batch gathered by index (the data stay on device). With a `data`
+    mesh (mvt_jax.sharding) the gathered batch is split over its devices."""
 
     def step(state: TrainState, images, targets, index):
         rng, step_rng = jax.random.split(state.rng)
+        batch_images, batch_targets = sharding.split_batch(
+            (to_float_images(images[index]), targets[index]), mesh
+        )
         grads, metrics = jax.grad(loss_fn, has_aux=True)(
-            state.params, to_float_images(images[index]), targets[index], step_rng
+            state.params, batch_images, batch_targets, step_rng
         )
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
@@ -95,7 +101,7 @@ def make_step(loss_fn, optimizer):
     return step
 
 
-def make_epoch(loss_fn, optimizer, scan: bool | None = None, step=None):
+def make_epoch(loss_fn, optimizer, scan: bool | None = None, step=None, mesh=None):
     """(state, images, targets, batches [S, B]) -> (state, mean metrics) over S steps.
 
     On accelerators the epoch is one jitted lax.scan (no per-step dispatch). On CPU it is a
@@ -103,7 +109,7 @@ def make_epoch(loss_fn, optimizer, scan: bool | None = None, step=None):
     to 28x (sub-pixel) slower inside a while loop than as a top-level program (RESULTS.md).
     `scan` forces either; `step` replaces make_step's (tests wrap it to count traces).
     """
-    step = step or make_step(loss_fn, optimizer)
+    step = step or make_step(loss_fn, optimizer, mesh)
     if scan is None:
         scan = jax.default_backend() != "cpu"
     if scan:
@@ -202,13 +208,18 @@ def fit(
     seed: int,
     log: Callable[[dict], None] = lambda record: None,
     desc: str = "train",
+    mesh="auto",
 ):
     """Trains params through the phases in order; returns (params, history).
 
     data: {'images': [N, H, W, C] uint8 (device), 'targets': [N] (device)}. Each phase starts a
     fresh optimizer (the report reloads weights between phases) and ends on its best validation
     parameters when select_best is set. history: one dict of metrics per epoch.
+    mesh: "auto" splits each batch over all local devices (data parallel, sharding.data_mesh);
+    None keeps one device; or a 1-D `data` Mesh.
     """
+    mesh = sharding.data_mesh() if mesh == "auto" else mesh
+    sharding.check_batch(batch_size, mesh)
     if len(train_index) < batch_size:
         raise ValueError(
             f"{len(train_index)} training samples, fewer than one batch of {batch_size}"
@@ -220,9 +231,13 @@ def fit(
     key = jax.random.PRNGKey(seed)
     for phase_number, phase in enumerate(phases):
         optimizer = make_optimizer(params, learning_rate, phase.trainable)
-        epoch_fn = make_epoch(make_loss(terms_fn, phase.weights, l2, regulariser), optimizer)
+        epoch_fn = make_epoch(
+            make_loss(terms_fn, phase.weights, l2, regulariser), optimizer, mesh=mesh
+        )
         key, phase_key = jax.random.split(key)
-        state = TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), phase_key)
+        state = sharding.replicate(
+            TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), phase_key), mesh
+        )
         best_value, best_params = np.inf, params
         bar = tqdm(range(phase.epochs), desc=f"{desc} [{phase.name}]", unit="epoch", leave=False)
         for epoch in bar:

@@ -1,0 +1,48 @@
+"""Data parallelism with JAX's own sharding: a 1-D `data` mesh over the local devices.
+
+Parameters and optimiser state are replicated; each mini-batch is split along its first axis, so
+XLA's SPMD partitioner runs one slice per device and all-reduces the gradients. With one device
+everything here is a no-op, and results match the single-device program up to floating-point
+reassociation of the gradient sum.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from mvt_jax.config import require
+
+AXIS = "data"
+
+
+def data_mesh(devices=None) -> Mesh | None:
+    """A 1-D mesh over `devices` (default: all local devices); None when there is only one."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    return Mesh(np.array(devices), (AXIS,)) if len(devices) > 1 else None
+
+
+def check_batch(batch_size: int, mesh: Mesh | None, what: str = "batch_size") -> None:
+    """Clear error, before tracing, when a batch cannot be split evenly over the mesh."""
+    if mesh is not None:
+        n = mesh.devices.size
+        require(
+            batch_size % n == 0,
+            f"{what} {batch_size} does not split over {n} devices; use a multiple of {n}",
+        )
+
+
+def replicate(tree, mesh: Mesh | None):
+    """Places every leaf on every device of the mesh (parameters, optimiser state)."""
+    if mesh is None:
+        return tree
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def split_batch(tree, mesh: Mesh | None):
+    """Inside jit: constrains every leaf's first (batch) axis to be split over the mesh."""
+    if mesh is None:
+        return tree
+    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding), tree)
