@@ -9,42 +9,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.envs.base import Env, State
+from target_env import TargetEnv
 
 from mvt_jax import compat, group_study, pretrain
 from mvt_jax.data.group import to_uint8
 from mvt_jax.models.conv_vae import VAE
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation, frozen_encoder
-
-
-class TargetEnv(Env):
-    """A trivial task: see a target t in [-1, 1], reward -(action - t)^2, a new t every step."""
-
-    def reset(self, rng):
-        target = jax.random.uniform(rng, (1,), minval=-1.0, maxval=1.0)
-        zero = jnp.zeros(())
-        return State(target, {"state": target}, zero, zero, {}, {"rng": rng})
-
-    def step(self, state, action):
-        rng, key = jax.random.split(state.info["rng"])
-        reward = -jnp.sum(jnp.square(action - state.pipeline_state))
-        target = jax.random.uniform(key, (1,), minval=-1.0, maxval=1.0)
-        info = dict(state.info, rng=rng)  # brax's wrappers keep their own keys in info
-        return state.replace(pipeline_state=target, obs={"state": target}, reward=reward, info=info)
-
-    @property
-    def observation_size(self):
-        return {"state": (1,)}
-
-    @property
-    def action_size(self):
-        return 1
-
-    @property
-    def backend(self):
-        return "none"
-
 
 TINY = ppo.PPOConfig(
     observation="privileged",
