@@ -9,6 +9,8 @@ from pathlib import Path
 
 import jax
 
+from mvt_jax import distributed
+
 
 def enable_compilation_cache(path: str | None = None) -> str:
     """Persists compiled programs (MJX compiles slowly on CPU) so later runs start faster.
@@ -36,7 +38,9 @@ def parse(
     add_arguments=None,
 ) -> Args:
     """Parses --preset and any number of --config.a.b=value (or --config.a.b value) overrides,
+    starts jax.distributed when the environment names several processes (mvt_jax.distributed),
     and turns on the persistent compilation cache."""
+    distributed.initialize_from_env()
     enable_compilation_cache()
     parser = argparse.ArgumentParser(
         description=description, formatter_class=argparse.RawDescriptionHelpFormatter

@@ -49,3 +49,61 @@ def test_ppo_runs_and_learns_on_two_devices():
     rewards = result["rewards"]
     assert rewards[0] < -5.0 and rewards[-1] > -2.0, rewards  # as on one device
     assert "divisible by the 2 local devices" in result["bad_split"]
+
+
+def test_two_processes_join_through_jax_distributed():
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    procs = []
+    for index in range(2):
+        env = dict(
+            os.environ,
+            JAX_PLATFORMS="cpu",
+            JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+            JAX_NUM_PROCESSES="2",
+            JAX_PROCESS_ID=str(index),
+        )
+        env.pop("XLA_FLAGS", None)
+        script = str(ROOT / "tests" / "scripts" / "two_processes.py")
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, script],
+                env=env,
+                cwd=ROOT,
+                text=True,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+            )
+        )
+    results = []
+    for proc in procs:
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err[-2000:]
+        results.append(json.loads(out.strip().splitlines()[-1]))
+    assert sorted(r["process_index"] for r in results) == [0, 1]
+    for r in results:
+        assert r["process_count"] == 2 and r["global_devices"] == 2
+        assert r["gathered"] == [1.0, 2.0]
+
+
+def test_distributed_env_errors_are_clear():
+    import pytest
+
+    from mvt_jax.distributed import initialize_from_env
+
+    assert initialize_from_env({}) is False
+    assert (
+        initialize_from_env(
+            {"JAX_COORDINATOR_ADDRESS": "x:1", "JAX_NUM_PROCESSES": "1", "JAX_PROCESS_ID": "0"}
+        )
+        is False
+    )
+    with pytest.raises(ValueError, match="JAX_NUM_PROCESSES is not"):
+        initialize_from_env({"JAX_COORDINATOR_ADDRESS": "x:1", "JAX_PROCESS_ID": "0"})
+    with pytest.raises(ValueError, match="not in"):
+        initialize_from_env(
+            {"JAX_COORDINATOR_ADDRESS": "x:1", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "2"}
+        )
