@@ -158,3 +158,54 @@ def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, tmp_path
     assert meta["epoch"] == best
     jax.tree.map(np.testing.assert_array_equal, loaded, params)
     np.testing.assert_allclose(auroc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1])), 0.75)
+
+
+def test_hdf5_loader_reads_the_original_layout_exactly(tmp_path):
+    import h5py
+
+    from mvt_jax.data.peg_hdf5 import load_episodes
+
+    rng = np.random.default_rng(0)
+    steps, size = 5, 64
+    written = []
+    for episode in range(3):
+        fields = {
+            "image": rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8),
+            "depth_data": rng.uniform(0.0, 2.5, (steps, size, size, 1)).astype(np.float32),
+            "optical_flow": rng.normal(size=(steps, size, size, 2)).astype(np.float32),
+            "ee_forces_continuous": rng.normal(size=(steps, 50, 6)).astype(np.float32),
+            "contact": (rng.uniform(size=(steps, 50)) > 0.9),
+            "proprio": rng.normal(size=(steps, 8)).astype(np.float32),
+            "action": rng.normal(size=(steps, 4)).astype(np.float32),
+        }
+        with h5py.File(tmp_path / f"episode_{episode}.h5", "w") as f:
+            for key, value in fields.items():
+                f.create_dataset(key, data=value)
+        written.append(fields)
+    data = load_episodes(sorted(tmp_path.glob("*.h5")), PegDataConfig(val_fraction=0.34))
+    assert len(data["action"]) == 3 * (steps - 1)
+    first = written[0]
+    np.testing.assert_array_equal(data["rgb"][:4], first["image"][:4])
+    np.testing.assert_array_equal(data["ft"][:4], first["ee_forces_continuous"][:4, -32:])
+    np.testing.assert_array_equal(data["flow"][:4], first["optical_flow"][:4])
+    depth = first["depth_data"][:4]
+    np.testing.assert_array_equal(data["depth"][:4], np.where(depth >= 2.0, 0.0, depth))
+    np.testing.assert_array_equal(data["contact_next"][:4], first["contact"][1:].any(axis=1))
+    np.testing.assert_array_equal(data["ee_next"][:4, :3], first["proprio"][1:, :3])
+    np.testing.assert_array_equal(data["ee_next"][:4, 3], first["proprio"][1:, 6])
+    assert (
+        len(
+            np.intersect1d(data["episode"][data["train_index"]], data["episode"][data["val_index"]])
+        )
+        == 0
+    )
+    # The same model trains on it: one loss evaluation on a batch.
+    model = MultimodalModel(MultimodalConfig())
+    batch = jax.tree.map(jnp.asarray, batch_of(data, np.arange(2)))
+    params = model.init(jax.random.PRNGKey(0), batch, jax.random.PRNGKey(1))["params"]
+    loss, _ = representation_loss(model, LossWeights())(params, batch, jax.random.PRNGKey(2))
+    assert np.isfinite(float(loss))
+    with pytest.raises(ValueError, match="missing fields"):
+        with h5py.File(tmp_path / "broken.h5", "w") as f:
+            f.create_dataset("image", data=first["image"])
+        load_episodes([tmp_path / "broken.h5", tmp_path / "episode_0.h5"], PegDataConfig())

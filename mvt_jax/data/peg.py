@@ -120,11 +120,17 @@ def collect(env: PegInsertion, cfg: PegDataConfig, seed: int, progress: bool = T
     episodes, steps = data["action"].shape[:2]
     data = {k: v.reshape(episodes * steps, *v.shape[2:]) for k, v in data.items()}
     data["episode"] = np.repeat(np.arange(episodes, dtype=np.int32), steps)
+    return with_partners_and_split(data, cfg, seed)
+
+
+def with_partners_and_split(data: dict, cfg: PegDataConfig, seed: int) -> dict:
+    """Adds unpaired partners (tips >= cfg.unpaired_min_distance apart) and an episode split."""
     data["unpaired_index"] = unpaired_partners(
         data["proprio"][:, :3], cfg.unpaired_min_distance, cfg.unpaired_candidates, seed
     )
     rng = np.random.default_rng(seed)
-    val_episodes = rng.permutation(episodes)[: max(1, round(cfg.val_fraction * episodes))]
+    episodes = np.unique(data["episode"])
+    val_episodes = rng.permutation(episodes)[: max(1, round(cfg.val_fraction * len(episodes)))]
     is_val = np.isin(data["episode"], val_episodes)
     data["train_index"] = np.nonzero(~is_val)[0].astype(np.int32)
     data["val_index"] = np.nonzero(is_val)[0].astype(np.int32)
