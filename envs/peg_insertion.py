@@ -15,8 +15,10 @@ peg; the `max_geom_pairs` custom numeric caps the contacts allocated per geom pa
 
 Control: the policy acts at 20 Hz (`control_dt` 0.05 s = 25 physics steps); an action in
 [-1, 1]^4 moves the wrist target by up to `max_delta` (x, y, z in m, yaw in rad) and the target is
-interpolated linearly over the physics steps. The F/T sensor is read at every physics step into a
-ring buffer of the last 32 readings (tared at reset: the hovering reading is subtracted).
+interpolated linearly over the physics steps; `CartesianWrist` turns targets into actuator
+commands (the one place a 7-DoF arm would plug in). The F/T sensor is read at every physics
+step into a ring buffer of the last 32 readings (tared at reset: the hovering reading is
+subtracted).
 
 Observation: `proprio` [8] (tip position, wrist velocity, yaw, yaw rate), `ft` [32, 6], `contact`
 [] (any peg contact), `pixels/rgb` [H, W, 3] and `pixels/depth` [H, W, 1] when images are on, and
@@ -169,7 +171,44 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> str:
     return " ".join(f"{v:.6f}" for v in (*right, *up))
 
 
-def build_mjcf(cfg: PegConfig) -> str:
+class CartesianWrist:
+    """The end effector's controller: four joints (slides x, y, z and a yaw hinge) under PD
+    position actuators, so a Cartesian target is directly the actuator command and the
+    compliance of contact is the PD gains' (REFERENCE.md section E).
+
+    The env talks to its controller only through this interface: the joints and actuators it adds
+    to the MJCF, `reset_qpos` for a start pose, `command` for a target (x, y, z, yaw) and
+    `wrist_state`. A 7-DoF arm would implement the same four methods (with inverse kinematics
+    or an operational-space law inside `command`).
+    """
+
+    joints = """
+      <joint name="x" type="slide" axis="1 0 0" armature="0.05"/>
+      <joint name="y" type="slide" axis="0 1 0" armature="0.05"/>
+      <joint name="z" type="slide" axis="0 0 1" armature="0.05"/>
+      <joint name="yaw" type="hinge" axis="0 0 1" armature="0.01"/>"""
+    actuators = """
+    <position name="x" joint="x" kp="1000" kv="40"/>
+    <position name="y" joint="y" kp="1000" kv="40"/>
+    <position name="z" joint="z" kp="300" kv="25"/>
+    <position name="yaw" joint="yaw" kp="5" kv="0.5"/>"""
+
+    def reset_qpos(self, wrist_pose: jax.Array) -> jax.Array:
+        """Joint positions that put the wrist at (x, y, z, yaw)."""
+        return wrist_pose
+
+    def command(self, data: mjx.Data, target: jax.Array) -> jax.Array:
+        """Actuator controls that drive the wrist towards the target (x, y, z, yaw)."""
+        del data  # position servos: the target is the command
+        return target
+
+    def wrist_state(self, data: mjx.Data) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """(position [3], velocity [3], yaw [], yaw rate []) of the wrist frame."""
+        return data.qpos[:3], data.qvel[:3], data.qpos[3], data.qvel[3]
+
+
+def build_mjcf(cfg: PegConfig, controller: CartesianWrist | None = None) -> str:
+    controller = controller or CartesianWrist()
     verts = cross_section(cfg.peg_shape, cfg.apothem)
     half_len = cfg.peg_length / 2.0
     if cfg.peg_shape == "square":
@@ -205,10 +244,7 @@ def build_mjcf(cfg: PegConfig) -> str:
 {walls}
     </body>
     <body name="wrist" pos="0 0 0" gravcomp="1">
-      <joint name="x" type="slide" axis="1 0 0" armature="0.05" damping="0"/>
-      <joint name="y" type="slide" axis="0 1 0" armature="0.05"/>
-      <joint name="z" type="slide" axis="0 0 1" armature="0.05"/>
-      <joint name="yaw" type="hinge" axis="0 0 1" armature="0.01"/>
+{controller.joints}
       <geom name="wrist" type="box" size="0.02 0.02 0.01" pos="0 0 0.01" contype="0"
             conaffinity="0" mass="0.5" rgba="0.3 0.3 0.35 1"/>
       <body name="ft" pos="0 0 -{_FT_BODY_GAP}" gravcomp="1">
@@ -223,11 +259,7 @@ def build_mjcf(cfg: PegConfig) -> str:
     <camera name="front" pos="{eye[0]} {eye[1]} {eye[2]}" fovy="45"
             xyaxes="{_look_at(eye, np.array([0.0, 0.0, 0.03]))}"/>
   </worldbody>
-  <actuator>
-    <position name="x" joint="x" kp="1000" kv="40"/>
-    <position name="y" joint="y" kp="1000" kv="40"/>
-    <position name="z" joint="z" kp="300" kv="25"/>
-    <position name="yaw" joint="yaw" kp="5" kv="0.5"/>
+  <actuator>{controller.actuators}
   </actuator>
   <sensor>
     <force name="ft_force" site="ft"/>
@@ -266,7 +298,8 @@ class PegInsertion(Env):
     def __init__(self, config: PegConfig | None = None):
         self.config = config or PegConfig()
         self.config.validate()
-        self.mj_model = mujoco.MjModel.from_xml_string(build_mjcf(self.config))
+        self.controller = CartesianWrist()
+        self.mj_model = mujoco.MjModel.from_xml_string(build_mjcf(self.config, self.controller))
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data0 = mjx.make_data(self.mjx_model)
         self.peg_geom = self.mj_model.geom("peg").id
@@ -323,13 +356,13 @@ class PegInsertion(Env):
         )
         wrist = jnp.concatenate([tip_xy, (tip_z + self.tip_offset)[None], yaw[None]])
         data = self._data0.replace(
-            qpos=wrist,
-            ctrl=wrist,
+            qpos=self.controller.reset_qpos(wrist),
             mocap_pos=jnp.concatenate([hole_xy, jnp.zeros(1)])[None],
         )
         friction = cfg.friction * jax.random.uniform(
             k_fric, (), minval=1 - cfg.friction_jitter, maxval=1 + cfg.friction_jitter
         )
+        data = data.replace(ctrl=self.controller.command(data, wrist))
         data = mjx.forward(self._model(friction), data)
         tare = data.sensordata[:6]
         info = {
@@ -361,7 +394,7 @@ class PegInsertion(Env):
         target = start + delta
 
         def physics(data, fraction):
-            data = data.replace(ctrl=start + fraction * delta)
+            data = data.replace(ctrl=self.controller.command(data, start + fraction * delta))
             data = mjx.step(model, data)
             return data, data.sensordata[:6] - info["tare"]
 
@@ -388,7 +421,7 @@ class PegInsertion(Env):
         return self.mjx_model.replace(geom_friction=friction_table)
 
     def tip_position(self, data: mjx.Data) -> jax.Array:
-        return data.qpos[:3] - jnp.array([0.0, 0.0, self.tip_offset])
+        return self.controller.wrist_state(data)[0] - jnp.array([0.0, 0.0, self.tip_offset])
 
     def in_contact(self, data: mjx.Data) -> jax.Array:
         contact = data._impl.contact
@@ -397,7 +430,8 @@ class PegInsertion(Env):
 
     def privileged_state(self, data: mjx.Data, info: dict) -> jax.Array:
         s = self.tip_position(data) - info["hole"]
-        return jnp.concatenate([s, data.qpos[3:4], data.qvel[:4]])
+        _, velocity, yaw, yaw_rate = self.controller.wrist_state(data)
+        return jnp.concatenate([s, yaw[None], velocity, yaw_rate[None]])
 
     def render(self, data: mjx.Data, info: dict):
         poses = ScenePoses(
@@ -412,8 +446,9 @@ class PegInsertion(Env):
 
     def _observe(self, data: mjx.Data, ft: jax.Array, info: dict):
         tip = self.tip_position(data)
+        _, velocity, yaw, yaw_rate = self.controller.wrist_state(data)
         obs = {
-            "proprio": jnp.concatenate([tip, data.qvel[:3], data.qpos[3:4], data.qvel[3:4]]),
+            "proprio": jnp.concatenate([tip, velocity, yaw[None], yaw_rate[None]]),
             "ft": ft,
             "contact": self.in_contact(data),
             "privileged_state": self.privileged_state(data, info),
@@ -428,7 +463,9 @@ class PegInsertion(Env):
 
     def _labels(self, data0, data1, frame0, frame1, obs1) -> dict[str, jax.Array]:
         labels = {
-            "ee_next": jnp.concatenate([self.tip_position(data1), data1.qpos[3:4]]),
+            "ee_next": jnp.concatenate(
+                [self.tip_position(data1), self.controller.wrist_state(data1)[2][None]]
+            ),
             "contact_next": obs1["contact"],
         }
         if frame0 is not None:
