@@ -48,7 +48,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from mvt_jax.config import require
-from mvt_jax.render import RenderConfig, Renderer
+from mvt_jax.render import Frame, RenderConfig, Renderer
 from mvt_jax.render.renderer import ScenePoses
 
 PEG_SHAPES = ("square", "triangle", "hexagon", "round", "semicircle")
@@ -376,10 +376,16 @@ class PegInsertion(Env):
             ),
             "steps": jnp.zeros((), jnp.int32),
         }
-        ft = jnp.zeros((FT_WINDOW, 6))
-        obs, frame = self._observe(data, ft, info)
-        info["frame"] = frame
-        info["labels"] = self._labels(data, data, frame, frame, obs)
+        info["ft"] = jnp.zeros((FT_WINDOW, 6))
+        obs, segmentation = self._observe(data, info["ft"], info)
+        info["labels"] = {"ee_next": self._ee_pose(data), "contact_next": obs["contact"]}
+        if segmentation is not None:
+            # Nothing has moved yet: zero flow, every seen pixel visible (same keys as step's).
+            info.update(depth=obs["pixels/depth"][..., 0], segmentation=segmentation)
+            info["labels"].update(
+                flow=jnp.zeros(segmentation.shape + (2,)),
+                flow_mask=(segmentation >= 0).astype(jnp.float32),
+            )
         reward, stage = staged_reward(obs["privileged_state"][:3], cfg)
         zero = jnp.zeros(())
         metrics = {"reward/staged": zero, "success": stage["stage/completion"], **stage}
@@ -400,12 +406,23 @@ class PegInsertion(Env):
 
         fractions = (jnp.arange(cfg.substeps, dtype=jnp.float32) + 1.0) / cfg.substeps
         data, readings = jax.lax.scan(physics, state.pipeline_state, fractions)
-        ft = jnp.concatenate([state.obs["ft"], readings])[-FT_WINDOW:]
+        # Step reads only pipeline_state and info, never state.obs: observation wrappers
+        # (mvt_jax.policy.observation) replace the observation dict between steps.
+        ft = jnp.concatenate([info["ft"], readings])[-FT_WINDOW:]
 
-        info = {**info, "target": target, "steps": info["steps"] + 1}
-        obs, frame = self._observe(data, ft, info)
-        labels = self._labels(state.pipeline_state, data, info["frame"], frame, obs)
-        info.update(frame=frame, labels=labels)
+        info = {**info, "target": target, "steps": info["steps"] + 1, "ft": ft}
+        obs, segmentation = self._observe(data, ft, info)
+        labels = {"ee_next": self._ee_pose(data), "contact_next": obs["contact"]}
+        if segmentation is not None:
+            flow, mask = self.renderer.optical_flow(
+                self.camera_poses(state.pipeline_state, info),
+                self.camera_poses(data, info),
+                Frame(None, info["depth"], info["segmentation"]),  # flow reads no colour
+                Frame(None, obs["pixels/depth"][..., 0], segmentation),
+            )
+            labels.update(flow=flow, flow_mask=mask.astype(jnp.float32))
+            info.update(depth=obs["pixels/depth"][..., 0], segmentation=segmentation)
+        info["labels"] = labels
         reward, stage = staged_reward(obs["privileged_state"][:3], cfg)
         metrics = dict(state.metrics)
         metrics.update({"reward/staged": reward, "success": stage["stage/completion"], **stage})
@@ -433,8 +450,9 @@ class PegInsertion(Env):
         _, velocity, yaw, yaw_rate = self.controller.wrist_state(data)
         return jnp.concatenate([s, yaw[None], velocity, yaw_rate[None]])
 
-    def render(self, data: mjx.Data, info: dict):
-        poses = ScenePoses(
+    def camera_poses(self, data: mjx.Data, info: dict) -> ScenePoses:
+        """What the renderer reads: the world's poses, this world's camera offset applied."""
+        return ScenePoses(
             data.geom_xpos,
             data.geom_xmat,
             data.cam_xpos.at[self.camera].add(info["camera_offset"]),
@@ -442,9 +460,14 @@ class PegInsertion(Env):
             data.xpos,
             data.xmat,
         )
-        return poses, self.renderer.render(poses)
+
+    def _ee_pose(self, data: mjx.Data) -> jax.Array:
+        return jnp.concatenate(
+            [self.tip_position(data), self.controller.wrist_state(data)[2][None]]
+        )
 
     def _observe(self, data: mjx.Data, ft: jax.Array, info: dict):
+        """(observation, segmentation or None when images are off)."""
         tip = self.tip_position(data)
         _, velocity, yaw, yaw_rate = self.controller.wrist_state(data)
         obs = {
@@ -453,26 +476,12 @@ class PegInsertion(Env):
             "contact": self.in_contact(data),
             "privileged_state": self.privileged_state(data, info),
         }
-        frame = None
-        if self.renderer is not None:
-            poses, frame = self.render(data, info)
-            obs["pixels/rgb"] = frame.rgb
-            obs["pixels/depth"] = frame.depth[..., None]
-            frame = (poses, frame)
-        return obs, frame
-
-    def _labels(self, data0, data1, frame0, frame1, obs1) -> dict[str, jax.Array]:
-        labels = {
-            "ee_next": jnp.concatenate(
-                [self.tip_position(data1), self.controller.wrist_state(data1)[2][None]]
-            ),
-            "contact_next": obs1["contact"],
-        }
-        if frame0 is not None:
-            (poses0, f0), (poses1, f1) = frame0, frame1
-            flow, mask = self.renderer.optical_flow(poses0, poses1, f0, f1)
-            labels.update(flow=flow, flow_mask=mask.astype(jnp.float32))
-        return labels
+        if self.renderer is None:
+            return obs, None
+        frame = self.renderer.render(self.camera_poses(data, info))
+        obs["pixels/rgb"] = frame.rgb
+        obs["pixels/depth"] = frame.depth[..., None]
+        return obs, frame.segmentation
 
 
 def random_action(rng: jax.Array) -> jax.Array:

@@ -82,12 +82,14 @@ def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float((ranks[labels].sum() - positives * (positives + 1) / 2) / (positives * negatives))
 
 
-def make_evaluate(model: MultimodalModel):
-    """(params, data, index [B]) -> per-sample validation outputs (jitted, deterministic z)."""
+def make_evaluate(model: MultimodalModel, loss_fn):
+    """(params, data, index [B]) -> (batch loss, per-sample validation outputs), jitted; the
+    outputs use the deterministic z (posterior mean)."""
 
     @jax.jit
     def evaluate(params, data, index):
         batch = _device_batch(data, index)
+        loss = loss_fn(params, batch, jax.random.PRNGKey(0))[0]
         out = model.apply({"params": params}, batch)
         result = {
             "contact_logit": out["contact_logit"],
@@ -110,18 +112,20 @@ def make_evaluate(model: MultimodalModel):
                 flow_zero_sum=jnp.sum(zero * moving, axis=(1, 2)),
                 flow_pixels=jnp.sum(moving, axis=(1, 2)),
             )
-        return result
+        return loss, result
 
     return evaluate
 
 
 def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: int) -> dict:
+    """One pass over the held-out samples: loss (mean over padded batches) and quality scores."""
     batches, mask = padded_batches(index, batch_size)
-    parts = [jax.device_get(evaluate(params, data, b)) for b in batches]
+    losses, parts = zip(*(jax.device_get(evaluate(params, data, b)) for b in batches), strict=True)
     keep = mask.reshape(-1) > 0
     out = {k: np.concatenate([p[k] for p in parts])[keep] for k in parts[0]}
     contact = out["contact_label"] > 0.5
     metrics = {
+        "loss": float(np.mean(losses)),
         "contact_accuracy": float(np.mean((out["contact_logit"] > 0) == contact)),
         "contact_auroc": auroc(out["contact_logit"], out["contact_label"]),
         "pairing_accuracy": float(
@@ -174,10 +178,7 @@ def train(
         ), metrics
 
     epoch_fn = make_epoch(loss_fn, optimizer, step=step)
-    evaluate = make_evaluate(model)
-    val_loss = jax.jit(
-        lambda p, idx: loss_fn(p, _device_batch(on_device, idx), jax.random.PRNGKey(0))[0]
-    )
+    evaluate = make_evaluate(model, loss_fn)
     state = sharding.replicate(
         TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), key), mesh
     )
@@ -188,13 +189,13 @@ def train(
         start = time.perf_counter()
         batches = shuffled_batches(rng, train_index, cfg.batch_size)
         state, train_metrics = epoch_fn(state, on_device, None, batches)
-        val_batches, _ = padded_batches(val_index, cfg.batch_size)
+        train_metrics = jax.device_get(train_metrics)
+        seconds = time.perf_counter() - start  # training only; validation is not counted
         record = {
             "epoch": epoch,
-            "seconds": time.perf_counter() - start,
-            "samples_per_s": batches.size / (time.perf_counter() - start),
-            **{f"train/{k}": float(v) for k, v in jax.device_get(train_metrics).items()},
-            "val/loss": float(np.mean([val_loss(state.params, b) for b in val_batches])),
+            "seconds": seconds,
+            "samples_per_s": batches.size / seconds,
+            **{f"train/{k}": float(v) for k, v in train_metrics.items()},
             **{
                 f"val/{k}": v
                 for k, v in validation_metrics(

@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
+from mvt_jax.policy import ppo
+
 
 class TargetEnv(Env):
     """A trivial task: see a target t in [-1, 1], reward -(action - t)^2, a new t every step."""
@@ -33,3 +35,21 @@ class TargetEnv(Env):
     @property
     def backend(self):
         return "none"
+
+
+# PPO small enough for CPU tests that still learns the task (reward -13 -> about 0 per episode).
+TINY = ppo.PPOConfig(
+    observation="privileged",
+    num_timesteps=40_000,
+    num_envs=16,
+    episode_length=20,
+    unroll_length=5,
+    batch_size=32,
+    num_minibatches=4,
+    num_updates_per_batch=4,
+    learning_rate=3e-3,
+    num_evals=3,
+    num_eval_envs=16,
+    policy_layers=(16, 16),
+    value_layers=(16, 16),
+)

@@ -9,29 +9,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from target_env import TargetEnv
+from target_env import TINY, TargetEnv
 
 from mvt_jax import compat, group_study, pretrain
 from mvt_jax.data.group import to_uint8
 from mvt_jax.models.conv_vae import VAE
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation, frozen_encoder
-
-TINY = ppo.PPOConfig(
-    observation="privileged",
-    num_timesteps=40_000,
-    num_envs=16,
-    episode_length=20,
-    unroll_length=5,
-    batch_size=32,
-    num_minibatches=4,
-    num_updates_per_batch=4,
-    learning_rate=3e-3,
-    num_evals=3,
-    num_eval_envs=16,
-    policy_layers=(16, 16),
-    value_layers=(16, 16),
-)
 
 
 def test_the_shim_replicates_along_a_device_axis():

@@ -12,20 +12,25 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_sharded_pretraining_matches_one_device():
+def _on_two_devices(script: str, timeout: int) -> dict:
+    """Runs tests/scripts/SCRIPT with 2 forced host devices; its last stdout line as JSON."""
     env = dict(
         os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
     )
     out = subprocess.run(
-        [sys.executable, str(ROOT / "tests" / "scripts" / "sharded_pretrain.py")],
+        [sys.executable, str(ROOT / "tests" / "scripts" / script)],
         check=True,
         capture_output=True,
         text=True,
         env=env,
         cwd=ROOT,
-        timeout=300,
+        timeout=timeout,
     )
-    result = json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_sharded_pretraining_matches_one_device():
+    result = _on_two_devices("sharded_pretrain.py", timeout=300)
     assert result["all_reduce"], "the sharded step did not split the batch"
     assert result["max_param_diff"] < 1e-5, result
     assert abs(result["val_single"] - result["val_split"]) < 1e-5 * max(1.0, result["val_single"])
@@ -33,19 +38,7 @@ def test_sharded_pretraining_matches_one_device():
 
 
 def test_ppo_runs_and_learns_on_two_devices():
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
-    )
-    out = subprocess.run(
-        [sys.executable, str(ROOT / "tests" / "scripts" / "ppo_two_devices.py")],
-        check=True,
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=ROOT,
-        timeout=600,
-    )
-    result = json.loads(out.stdout.strip().splitlines()[-1])
+    result = _on_two_devices("ppo_two_devices.py", timeout=600)
     rewards = result["rewards"]
     assert rewards[0] < -5.0 and rewards[-1] > -2.0, rewards  # as on one device
     assert "divisible by the 2 local devices" in result["bad_split"]

@@ -100,7 +100,7 @@ class Renderer:
         geom = jnp.where(hit, geom, -1)
         t = jnp.where(hit, t, 0.0)
 
-        rgb = self._colour(data, geom, pose.cam_pos + t[:, None] * dirs, dirs)
+        rgb = self._colour(data, pose, geom, pose.cam_pos + t[:, None] * dirs, dirs)
         if scene.has_translucent:
             # One layer of alpha blending: the nearest opaque surface shows through.
             alpha = jnp.asarray(scene.rgba[:, 3])[jnp.maximum(geom, 0)]
@@ -109,7 +109,7 @@ class Renderer:
             )
             g_back = jnp.where(t_back <= scene.far, g_back, -1)
             t_back = jnp.where(g_back >= 0, t_back, 0.0)
-            behind = self._colour(data, g_back, pose.cam_pos + t_back[:, None] * dirs, dirs)
+            behind = self._colour(data, pose, g_back, pose.cam_pos + t_back[:, None] * dirs, dirs)
             rgb = jnp.where(
                 (alpha < 1.0)[:, None], alpha[:, None] * rgb + (1 - alpha[:, None]) * behind, rgb
             )
@@ -121,9 +121,8 @@ class Renderer:
             segmentation=geom.reshape(h, w).astype(jnp.int32),
         )
 
-    def _colour(self, data, geom, point, dirs):
+    def _colour(self, data, pose: flow.Pose, geom, point, dirs):
         scene = self.scene
-        pose = self.pose(data)
         normal = raycast.surface_normal(scene, geom, point, pose.geom_xpos, pose.geom_xmat)
         # Face the viewer (the inside of a solid, seen from inside, is lit like its outside).
         normal = jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
@@ -142,7 +141,9 @@ class Renderer:
         return jnp.where((geom >= 0)[:, None], rgb, jnp.asarray(self.config.background, rgb.dtype))
 
     def optical_flow(self, data0, data1, frame0: Frame, frame1: Frame):
-        """Exact flow [H, W, 2] (pixels, x right, y down) and visibility mask [H, W], t to t+1."""
+        """Exact flow [H, W, 2] (pixels, x right, y down) and visibility mask [H, W], t to t+1.
+
+        Reads only the frames' depth and segmentation (their rgb may be None)."""
         cfg = self.config
         return flow.exact_flow(
             self.rays,

@@ -33,7 +33,7 @@ def light_directions(lights: sc.Lights, point, pos, xdir):
     directional = jnp.asarray(lights.directional)[:, None]
     towards = jnp.where(directional, -xdir / jnp.linalg.norm(xdir, axis=-1, keepdims=True), towards)
     dist = jnp.where(jnp.asarray(lights.directional), jnp.inf, dist)
-    return towards, dist, xdir
+    return towards, dist
 
 
 def shade(
@@ -62,7 +62,7 @@ def shade(
     )
     if lights.ids.size:
         pos, xdir = light_poses(lights, body_xpos, body_xmat)
-        towards, dist, xdir = light_directions(lights, point, pos, xdir)
+        towards, dist = light_directions(lights, point, pos, xdir)
         lambert = jnp.maximum(jnp.sum(normal[..., None, :] * towards, -1), 0.0)
         # Spot cone: angle between the light's axis and the direction to the point.
         axis = xdir / jnp.linalg.norm(xdir, axis=-1, keepdims=True)
