@@ -13,12 +13,17 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+# The pmap axis name of brax's PPO, SAC and APG. jax's pmap now runs as a jit over a mesh of that
+# axis and keys its compile cache on the inputs' mesh: a replica laid out on any other axis name
+# compiles brax's training epoch a second time when the epoch is fed its own output.
+BRAX_PMAP_AXIS = "i"
 
-def device_put_replicated(tree, devices):
+
+def device_put_replicated(tree, devices, axis_name: str = BRAX_PMAP_AXIS):
     """What jax < 0.10 did: each leaf stacked on a new leading axis, one slice per device, as the
-    input that `jax.pmap` over `devices` expects."""
+    input that `jax.pmap(..., axis_name=axis_name)` over `devices` expects."""
     devices = list(devices)
-    sharding = NamedSharding(Mesh(np.array(devices), ("devices",)), PartitionSpec("devices"))
+    sharding = NamedSharding(Mesh(np.array(devices), (axis_name,)), PartitionSpec(axis_name))
 
     def put(leaf):
         leaf = jnp.asarray(leaf)

@@ -28,6 +28,23 @@ def test_the_shim_replicates_along_a_device_axis():
     assert hasattr(jax, "device_put_replicated")  # brax's PPO calls it
 
 
+def test_a_replicated_state_does_not_retrace_brax_s_pmap_on_its_own_output():
+    """brax feeds its pmapped training epoch the shim's replica, then the epoch's own output: the
+    second call must hit the compile cache (it compiled the whole epoch twice before)."""
+    traces = []
+
+    def epoch(state):
+        traces.append(1)
+        return state + 1.0
+
+    step = jax.pmap(epoch, axis_name=compat.BRAX_PMAP_AXIS)
+    state = compat.device_put_replicated(jnp.zeros(3), jax.local_devices()[:1])
+    for _ in range(3):
+        state = step(state)
+    assert len(traces) == 1
+    np.testing.assert_array_equal(state, [[3.0, 3.0, 3.0]])
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """PPO on the trivial task (through the shim), its folder and progress records."""

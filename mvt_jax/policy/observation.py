@@ -27,18 +27,23 @@ Encoder = Callable[[jax.Array], jax.Array]  # float image [H, W, 3] -> z [latent
 
 
 def frozen_encoder(checkpoint) -> tuple[Encoder, int]:
-    """(encode, latent size) from a VAE checkpoint of the group study: the mean of q(z | x) of
-    the image quantised as the training data were, with the parameters held constant."""
+    """(encode, latent size) from a VAE checkpoint of the group study (see vae_encoder)."""
     name, model, params, _ = group_study.load_checkpoint(checkpoint)
     if not isinstance(model, VAE):
         raise ValueError(f"{checkpoint} holds a {name} model, not a VAE: it has no latent")
+    return vae_encoder(model, params), model.config.latent_dim
+
+
+def vae_encoder(model: VAE, params) -> Encoder:
+    """The mean of q(z | x) of the image quantised as the training data were, with the
+    parameters held constant."""
     params = jax.lax.stop_gradient(params)
 
     def encode(image: jax.Array) -> jax.Array:
         x = pretrain.to_float_images(to_uint8(image))[None]
         return model.apply(params, x, method=VAE.encode)[0]
 
-    return encode, model.config.latent_dim
+    return encode
 
 
 class PolicyObservation(Wrapper):

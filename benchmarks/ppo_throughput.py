@@ -1,0 +1,109 @@
+"""PPO training env steps/s on the group task by what the policy sees (issue 4).
+
+  python benchmarks/ppo_throughput.py [--observations latent privileged pixels] [--envs 4096]
+      [--image-size 64] [--iterations 4] [--json PATH]
+
+Each observation kind runs brax's PPO (`mvt_jax.policy.ppo.train`, the trainer train.py uses) for
+two epochs of `iterations` training iterations. brax times each epoch (`training/sps`): the first
+includes the compile of the training step, the second does not, so the second is the throughput and
+the difference of the two epoch times is the compile. The latent encoder is a freshly initialised
+VAE of the study (the same compute as a trained one). Every kind renders the 64x64 image in the
+env step (the group env always does); `privileged` then ignores it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import timing
+
+from envs.group_orientation import GroupConfig, GroupOrientation
+from mvt_jax import group_study
+from mvt_jax.policy import ppo
+from mvt_jax.policy.observation import PolicyObservation, vae_encoder
+
+
+def policy_env(kind: str, image_size: int) -> PolicyObservation:
+    env_cfg = GroupConfig(image_size=image_size)
+    encode = None
+    if kind == "latent":
+        shape = (image_size, image_size)
+        model = group_study.build_model("vae1", group_study.StudyConfig(), shape)
+        encode = vae_encoder(model, group_study.init_params(model, shape, 0))
+    return PolicyObservation(
+        GroupOrientation(env_cfg), kind, encode, action_scale=env_cfg.max_angular_speed
+    )
+
+
+def measure(kind: str, args) -> dict:
+    cfg = ppo.PPOConfig(
+        observation=kind,
+        num_envs=args.envs,
+        batch_size=args.batch_size,
+        num_minibatches=args.minibatches,
+        unroll_length=args.unroll,
+        num_evals=3,  # the initial evaluation, then two timed epochs
+        num_eval_envs=args.eval_envs,
+        episode_length=args.episode_length,
+    )
+    per_iteration = ppo.steps_per_iteration(cfg)
+    cfg = ppo.dataclasses.replace(cfg, num_timesteps=2 * args.iterations * per_iteration)
+    with tempfile.TemporaryDirectory() as folder:
+        start = time.perf_counter()
+        ppo.train(policy_env(kind, args.image_size), cfg, Path(folder), desc=f"ppo-{kind}")
+        wall = time.perf_counter() - start
+        records = [json.loads(line) for line in open(Path(folder) / "progress.jsonl")]
+    epochs = [r for r in records if "training/sps" in r]
+    if len(epochs) != 2:
+        raise RuntimeError(f"expected 2 training epochs, brax reported {len(epochs)}")
+    first, second = epochs
+    epoch_steps = args.iterations * per_iteration
+    first_s = epoch_steps / first["training/sps"]
+    second_s = epoch_steps / second["training/sps"]
+    return {
+        "observation": kind,
+        "envs": args.envs,
+        "env_steps_per_epoch": epoch_steps,
+        "train_env_steps_per_s": second["training/sps"],
+        "epoch_s": second_s,
+        "first_epoch_s": first_s,
+        "compile_s": first_s - second_s,
+        "wall_s_incl_evals": wall,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--observations", nargs="+", default=["latent", "privileged", "pixels"])
+    parser.add_argument("--envs", type=int, default=4096)
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--batch-size", type=int, default=512)
+    parser.add_argument("--minibatches", type=int, default=32)
+    parser.add_argument("--unroll", type=int, default=10)
+    parser.add_argument("--iterations", type=int, default=4, help="training iterations per epoch")
+    parser.add_argument("--eval-envs", type=int, default=128)
+    parser.add_argument("--episode-length", type=int, default=200)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    if (args.batch_size * args.minibatches) % args.envs:
+        parser.error("--batch-size * --minibatches must be a multiple of --envs")
+    head = timing.header("ppo_throughput", image_size=args.image_size)
+    print(head["device"])
+    rows = []
+    for kind in args.observations:
+        row = measure(kind, args)
+        rows.append(row)
+        print(
+            f"{kind:>10}: {row['train_env_steps_per_s']:,.0f} env steps/s at {args.envs} envs "
+            f"(epoch {row['epoch_s']:.2f} s; compile ~{row['compile_s']:.1f} s)",
+            flush=True,
+        )
+        timing.write_json(args.json, head, rows)
+
+
+if __name__ == "__main__":
+    main()
