@@ -1,6 +1,7 @@
 """Score policies by cumulative reward in closed loop, as Ma's report does.
 
   python eval.py runs/RUN                          # every trained policy of a run, and a GIF
+  python eval.py runs/peg-RUN --runs 256           # a peg run: insertion success per policy
   python eval.py --task group --policy perfect --runs 5 --steps 1000
   python eval.py --task group --policy random --json random.json
   python eval.py --task group --policy runs/RUN/checkpoints/vae1 --policy runs/RUN/checkpoints/cnn
@@ -8,6 +9,9 @@
 Each policy runs `--runs` independent episodes of `--steps` steps; the table shows every run's
 cumulative reward, the median and the ratio to the perfect policy, which is measured in the same
 call. A policy that is not `perfect` or `random` is a checkpoint folder written by train.py.
+For a peg run (`train.py --config.task=peg`), every PPO policy of the run is scored by insertion
+success over --runs episodes of --steps control steps (default: the run's eval settings) beside
+the scripted heuristic and random actions, on the same worlds.
 Environment settings take --config.env.KEY=VALUE overrides (same keys as train.py); evaluate a
 checkpoint with the preset (or image size) it was trained with.
 """
@@ -22,7 +26,7 @@ from pathlib import Path
 import jax
 
 from envs.group_orientation import GroupOrientation
-from mvt_jax import cli, evaluate, group_study, pipeline, viz
+from mvt_jax import cli, evaluate, group_study, peg_pipeline, pipeline, viz
 
 BUILTIN_POLICIES = {"perfect": evaluate.perfect_policy, "random": evaluate.uniform_random_policy}
 
@@ -34,8 +38,8 @@ def _arguments(parser) -> None:
     parser.add_argument(
         "--policy", action="append", help="perfect, random or a checkpoint folder (repeatable)"
     )
-    parser.add_argument("--runs", type=int, default=5)
-    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--runs", type=int, default=None, help="runs (peg: episodes); group: 5")
+    parser.add_argument("--steps", type=int, default=None, help="steps per run; group: 1000")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="also write the table as JSON here")
 
@@ -45,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     opts = args.rest
     if opts.run_dir is not None:
         return evaluate_run(opts)
+    opts.runs = 5 if opts.runs is None else opts.runs
+    opts.steps = 1000 if opts.steps is None else opts.steps
     names = opts.policy or ["perfect", "random"]
     try:
         cfg = pipeline.make_config(args.preset, args.overrides)
@@ -105,12 +111,19 @@ def evaluate_run(opts) -> int:
     try:
         if opts.policy:
             raise ValueError("give a run folder or --policy, not both")
+        cfg, checkpoints, policies = pipeline.load_run(opts.run_dir)
+        if isinstance(cfg, peg_pipeline.PegTrainConfig):
+            opts.runs = cfg.eval.episodes if opts.runs is None else opts.runs
+            opts.steps = cfg.eval.steps if opts.steps is None else opts.steps
+        opts.runs = 5 if opts.runs is None else opts.runs
+        opts.steps = 1000 if opts.steps is None else opts.steps
         if opts.runs < 1 or opts.steps < 1 or opts.gif_steps < 1:
             raise ValueError("--runs, --steps and --gif-steps must be >= 1")
-        cfg, checkpoints, policies = pipeline.load_run(opts.run_dir)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    if isinstance(cfg, peg_pipeline.PegTrainConfig):
+        return evaluate_peg_run(opts, cfg, checkpoints, policies)
     if not checkpoints and not policies:
         print(f"[eval] {opts.run_dir} has no trained policy yet; scoring the baselines only")
     eval_cfg = evaluate.EvalConfig(runs=opts.runs, steps=opts.steps)
@@ -122,6 +135,30 @@ def evaluate_run(opts) -> int:
     best = max(trained, key=lambda r: r["median"])["policy"] if trained else "perfect"
     key = jax.random.PRNGKey(opts.seed)
     frames = evaluate.rollout_frames(env, scored[best], key, opts.gif_steps)
+    gif = viz.save_gif(frames, Path(opts.run_dir) / "figures" / f"rollout-{best}.gif")
+    print(f"[eval] wrote {gif}")
+    if opts.json:
+        opts.json.parent.mkdir(parents=True, exist_ok=True)
+        opts.json.write_text(json.dumps({"run": str(opts.run_dir), "rows": rows}, indent=2))
+    return 0
+
+
+def evaluate_peg_run(opts, cfg, representations: dict[str, Path], policies: dict[str, Path]) -> int:
+    """Insertion success of a peg run's PPO policies beside the heuristic and random actions,
+    and a GIF of the most successful one from the env's own rendered frames."""
+    eval_cfg = peg_pipeline.PegEvalConfig(episodes=opts.runs, steps=opts.steps)
+    rows = peg_pipeline.score_run(cfg, policies, eval_cfg)
+    print(
+        peg_pipeline.markdown_tables(
+            peg_pipeline.representation_rows(representations), rows, eval_cfg
+        )
+    )
+    best = max(rows, key=lambda r: (r["policy"] in policies, r["success_at_end"]))["policy"]
+    env = peg_pipeline.eval_env(cfg, eval_cfg)
+    scored = peg_pipeline.run_policies(cfg, env, policies)
+    frames = peg_pipeline.rollout_frames(
+        env, scored[best], jax.random.PRNGKey(opts.seed), min(opts.gif_steps, opts.steps)
+    )
     gif = viz.save_gif(frames, Path(opts.run_dir) / "figures" / f"rollout-{best}.gif")
     print(f"[eval] wrote {gif}")
     if opts.json:

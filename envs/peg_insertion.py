@@ -84,6 +84,10 @@ class PegConfig:
     camera_jitter: float = 0.0  # m, uniform offset of the camera position per world
     # Observation
     image_size: int = 64  # 0 turns images (and flow labels) off
+    # The optical-flow label of each transition (data collection). Policies never read it:
+    # PPO and evaluation turn it off, which drops the flow pass and the previous frame's depth
+    # and segmentation from the state.
+    flow_labels: bool = True
     episode_length: int = 100  # control steps
     # Reward
     reach_scale: float = 1.0  # c_r
@@ -379,7 +383,7 @@ class PegInsertion(Env):
         info["ft"] = jnp.zeros((FT_WINDOW, 6))
         obs, segmentation = self._observe(data, info["ft"], info)
         info["labels"] = {"ee_next": self._ee_pose(data), "contact_next": obs["contact"]}
-        if segmentation is not None:
+        if segmentation is not None and cfg.flow_labels:
             # Nothing has moved yet: zero flow, every seen pixel visible (same keys as step's).
             info.update(depth=obs["pixels/depth"][..., 0], segmentation=segmentation)
             info["labels"].update(
@@ -413,7 +417,7 @@ class PegInsertion(Env):
         info = {**info, "target": target, "steps": info["steps"] + 1, "ft": ft}
         obs, segmentation = self._observe(data, ft, info)
         labels = {"ee_next": self._ee_pose(data), "contact_next": obs["contact"]}
-        if segmentation is not None:
+        if segmentation is not None and cfg.flow_labels:
             flow, mask = self.renderer.optical_flow(
                 self.camera_poses(state.pipeline_state, info),
                 self.camera_poses(data, info),

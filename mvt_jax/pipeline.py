@@ -11,27 +11,25 @@ interrupted mid-training starts again; PPO continues from its newest checkpoint)
 from __future__ import annotations
 
 import dataclasses
-import datetime
 import json
-import secrets
 import time
 from pathlib import Path
 
 import numpy as np
-from tensorboardX import SummaryWriter
 
 from envs.conversation import ConversationConfig
 from envs.group_orientation import GroupConfig, GroupOrientation
 from mvt_jax import config as config_lib
-from mvt_jax import evaluate, group_study, viz
+from mvt_jax import evaluate, group_study, peg_pipeline, viz
 from mvt_jax.config import require
 from mvt_jax.data import group as group_data
 from mvt_jax.data import store
 from mvt_jax.models.conv_vae import VAEConfig
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import OBSERVATIONS, PolicyObservation, frozen_encoder
+from mvt_jax.run_folder import log_metrics, open_run
 
-TASKS = ("group",)
+TASKS = ("group", "peg")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,7 +47,7 @@ class TrainConfig:
     eval: evaluate.EvalConfig = dataclasses.field(default_factory=evaluate.EvalConfig)
 
     def validate(self) -> None:
-        require(self.task in TASKS, f"task must be one of {TASKS}, got {self.task!r}")
+        require(self.task == "group", f"TrainConfig is the group task, got task={self.task!r}")
         require(
             self.preset in PRESETS, f"preset must be one of {list(PRESETS)}, got {self.preset!r}"
         )
@@ -134,61 +132,29 @@ PRESETS = {
 }
 
 
-def make_config(preset: str = "quick", overrides: tuple[str, ...] | list[str] = ()) -> TrainConfig:
-    """The named preset with dotted overrides applied, validated (before anything is jitted)."""
+def task_of(overrides) -> str:
+    """The task an override list asks for (`task=...`, the last one wins); group by default."""
+    task = "group"
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if key.strip() == "task":
+            task = value.strip()
+    require(task in TASKS, f"task must be one of {TASKS}, got {task!r}")
+    return task
+
+
+def make_config(
+    preset: str = "quick", overrides: tuple[str, ...] | list[str] = ()
+) -> TrainConfig | peg_pipeline.PegTrainConfig:
+    """The task's named preset with dotted overrides applied, validated (before anything is
+    jitted). `task=peg` among the overrides selects the peg task's config and presets."""
+    if task_of(overrides) == "peg":
+        return peg_pipeline.make_config(preset, overrides)
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {list(PRESETS)}")
     cfg = config_lib.apply_overrides(PRESETS[preset](), overrides)
     cfg.validate()
     return cfg
-
-
-def run_folder(cfg: TrainConfig) -> Path:
-    """The run's folder: cfg.run_dir, or a new runs/<task>-<date>-<id>."""
-    if cfg.run_dir:
-        return Path(cfg.run_dir)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{cfg.task}-{stamp}-{secrets.token_hex(2)}"
-
-
-def open_run(cfg: TrainConfig) -> Path:
-    """Creates (or reopens, to resume) the run folder and writes config.json.
-
-    Reopening a folder made with other settings is an error: its finished stages would not
-    belong to this config.
-    """
-    folder = run_folder(cfg)
-    path = folder / "config.json"
-    saved = config_lib.to_dict(cfg)
-    if path.exists() and json.loads(path.read_text()) != saved:
-        raise ValueError(
-            f"{path} holds a different config; resume with the same settings or choose another "
-            "--config.run_dir"
-        )
-    folder.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(saved, indent=2))
-    return folder
-
-
-_TENSORBOARD: dict[Path, SummaryWriter] = {}
-
-
-def log_metrics(folder: Path, record: dict) -> None:
-    """Appends the record to folder/metrics.jsonl and its numbers to TensorBoard (folder/tb):
-    tags are <model or policy or stage>/<key>, x is the record's step (PPO) or epoch (study)."""
-    with open(folder / "metrics.jsonl", "a") as f:
-        f.write(json.dumps(record) + "\n")
-    writer = _TENSORBOARD.get(folder)
-    if writer is None:
-        writer = _TENSORBOARD[folder] = SummaryWriter(str(folder / "tb"))
-    prefix = record.get("model") or record.get("policy") or record.get("stage", "run")
-    if "phase" in record:
-        prefix = f"{prefix}/{record['phase']}"
-    step = int(record.get("step", record.get("epoch", 0)))
-    for key, value in record.items():
-        if isinstance(value, int | float) and key not in ("step", "epoch", "phase_index"):
-            writer.add_scalar(f"{prefix}/{key}", value, step)
-    writer.flush()
 
 
 def stage_collect(folder: Path, cfg: TrainConfig) -> tuple[dict[str, np.ndarray], dict]:
@@ -372,13 +338,16 @@ def stage_evaluate(
     return rows
 
 
-def load_run(folder: Path) -> tuple[TrainConfig, dict[str, Path], dict[str, Path]]:
-    """(config, study checkpoints, PPO policy folders) of an existing run folder."""
+def load_run(folder: Path):
+    """(config, study checkpoints or peg representations, PPO policy folders) of a run folder."""
     folder = Path(folder)
     path = folder / "config.json"
     if not path.exists():
         raise ValueError(f"{folder} is not a run folder (no config.json)")
-    cfg = config_lib.from_dict(TrainConfig, json.loads(path.read_text()))
+    saved = json.loads(path.read_text())
+    if saved.get("task") == "peg":
+        return peg_pipeline.load_run(folder)
+    cfg = config_lib.from_dict(TrainConfig, saved)
     checkpoints = group_study.existing_checkpoints(folder / "checkpoints", cfg.study.models)
     policies = {
         f"ppo-{k}": ppo.policy_folder(folder / "ppo" / k)
@@ -391,14 +360,17 @@ def load_run(folder: Path) -> tuple[TrainConfig, dict[str, Path], dict[str, Path
 STAGES = ("collect", "pretrain", "ppo", "evaluate")
 
 
-def check_models(cfg: TrainConfig, models: tuple[str, ...] | None) -> None:
+def check_models(cfg, models: tuple[str, ...] | None) -> None:
     """ValueError unless every name in `models` is one of cfg.study.models."""
+    if isinstance(cfg, peg_pipeline.PegTrainConfig):
+        require(not models, "--models selects group-study models; the peg task has none")
+        return
     unknown = [m for m in models or () if m not in cfg.study.models]
     require(not unknown, f"models {unknown} are not in study.models {list(cfg.study.models)}")
 
 
 def train(
-    cfg: TrainConfig,
+    cfg,
     folder: Path | None = None,
     stop_after: str = "evaluate",
     models: tuple[str, ...] | None = None,
@@ -409,6 +381,9 @@ def train(
     share the pretrain stage of one run folder; evaluation then waits for a call that finds
     every checkpoint.
     """
+    if isinstance(cfg, peg_pipeline.PegTrainConfig):
+        check_models(cfg, models)
+        return peg_pipeline.train(cfg, folder or open_run(cfg), stop_after)
     cfg.validate()
     require(stop_after in STAGES, f"stop_after must be one of {STAGES}, got {stop_after!r}")
     check_models(cfg, models)

@@ -69,6 +69,31 @@ def loss_curves(history: list[dict], path: Path, title: str = "") -> Path:
     return path
 
 
+def metric_panels(
+    history: list[dict], panels: dict[str, list[str]], path: Path, title: str = ""
+) -> Path:
+    """One panel per entry of `panels` (panel title -> the history keys drawn in it, per epoch);
+    keys missing from the history are skipped, as are panels left empty."""
+    panels = {t: [k for k in keys if any(k in r for r in history)] for t, keys in panels.items()}
+    panels = {t: keys for t, keys in panels.items() if keys}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(
+        1, max(len(panels), 1), figsize=(3.2 * max(len(panels), 1), 3), squeeze=False
+    )
+    x = np.arange(1, len(history) + 1)
+    for ax, (name, keys) in zip(axes[0], panels.items(), strict=False):
+        for key in keys:
+            ax.plot(x, [r.get(key, np.nan) for r in history], label=key.split("/", 1)[-1])
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("epoch")
+        ax.legend(fontsize=6)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
 def save_gif(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 4) -> Path:
     """Float frames [T, H, W, 3] in [0, 1] -> an animated GIF, each pixel a scale x scale block."""
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -59,7 +59,7 @@ def test_json_round_trip():
         ("env.image_size=0", "image_size"),
         ("env.conversation.talk_mean=0.5", "talk_mean"),
         ("data.num_runs=0", "num_runs"),
-        ("task=peg", "task"),
+        ("task=walk", "task must be one of"),
         ("policies=latent,rgb", "policies"),
         ("ppo.num_envs=0", "num_envs"),
         ("ppo.num_envs=48", "multiple of ppo.num_envs"),

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +22,9 @@ import numpy as np
 from tqdm import tqdm
 
 from envs.peg_insertion import PegInsertion, heuristic_action
+from mvt_jax import config as config_lib
 from mvt_jax.config import require
+from mvt_jax.data import store
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,21 +104,51 @@ def unpaired_partners(tips: np.ndarray, min_distance: float, candidates: int, se
     return draws[np.arange(len(tips)), pick].astype(np.int32)
 
 
-def collect(env: PegInsertion, cfg: PegDataConfig, seed: int, progress: bool = True) -> dict:
-    """The dataset as host numpy arrays [N, ...] plus episode ids, split and unpaired partners."""
+def collect(
+    env: PegInsertion,
+    cfg: PegDataConfig,
+    seed: int,
+    progress: bool = True,
+    shard_folder: str | Path | None = None,
+) -> dict:
+    """The dataset as host numpy arrays [N, ...] plus episode ids, split and unpaired partners.
+
+    With `shard_folder`, each chunk of `parallel_episodes` episodes is written there as a shard
+    (mvt_jax.data.store: atomic, with the env and data config, seed and a checksum), and shards
+    already there for the same settings are read instead of collected again, so an interrupted
+    collection resumes at its first missing shard.
+    """
     cfg.validate()
-    if env.renderer is None:
-        raise ValueError("peg data needs images: build the env with image_size > 0")
+    if env.renderer is None or not env.config.flow_labels:
+        raise ValueError("peg data needs images and flow labels: image_size > 0, flow_labels on")
     chunks = math.ceil(cfg.num_episodes / cfg.parallel_episodes)
     worlds = min(cfg.parallel_episodes, cfg.num_episodes)
-    collect_chunk = _collect_chunk(env, cfg, worlds)
-    parts = []
+    collect_chunk = None
+    settings = {
+        "env": config_lib.to_dict(env.config),
+        "data": config_lib.to_dict(cfg),
+        "seed": seed,
+    }
+    parts, reused = [], 0
     key = jax.random.PRNGKey(seed)
-    for chunk in tqdm(
-        range(chunks), desc="collect peg episodes", unit="chunk", disable=not progress
-    ):
+    bar = tqdm(range(chunks), desc="collect peg episodes", unit="chunk", disable=not progress)
+    for chunk in bar:
+        path = None if shard_folder is None else Path(shard_folder) / f"shard-{chunk:05d}"
+        if path is not None and store.exists(path):
+            arrays, meta = store.load(path)
+            if {k: meta.get(k) for k in settings} == settings and meta.get("chunk") == chunk:
+                parts.append(arrays)
+                reused += 1
+                continue
+        if collect_chunk is None:  # compiled only when a chunk is missing
+            collect_chunk = _collect_chunk(env, cfg, worlds)
         chunk_key = jax.random.fold_in(key, chunk)
-        parts.append(jax.device_get(collect_chunk(jax.random.split(chunk_key, worlds))))
+        arrays = jax.device_get(collect_chunk(jax.random.split(chunk_key, worlds)))
+        if path is not None:
+            store.save(path, arrays, {**settings, "chunk": chunk})
+        parts.append(arrays)
+    if reused:
+        print(f"[collect] reusing {reused} of {chunks} shards in {shard_folder}")
     data = {k: np.concatenate([p[k] for p in parts])[: cfg.num_episodes] for k in parts[0]}
     episodes, steps = data["action"].shape[:2]
     data = {k: v.reshape(episodes * steps, *v.shape[2:]) for k, v in data.items()}

@@ -2,8 +2,9 @@
 
 `PolicyObservation` replaces the env's observation dict with the policy's input, so the rollout
 buffers of PPO hold only that:
-  latent      obs['state'] = mean of q(z | rendered image) of a frozen encoder (params closed
-              over, no gradient), optionally with low-dimensional keys (e.g. proprio) appended;
+  latent      obs['state'] = mean of q(z | observation) of a frozen encoder (params closed over,
+              no gradient; it reads the rendered image, and for the peg task also F/T and
+              proprio), optionally with low-dimensional keys (e.g. proprio) appended;
   privileged  obs['state'] = the env's `privileged_state` (the upper bound);
   pixels      obs['pixels/rgb'] = the rendered image (end-to-end PPO with brax's vision nets).
 It also scales PPO's actions from [-1, 1] to the env's units. The wrapped env must not read
@@ -23,7 +24,7 @@ from mvt_jax.data.group import to_uint8
 from mvt_jax.models.conv_vae import VAE
 
 OBSERVATIONS = ("latent", "privileged", "pixels")
-Encoder = Callable[[jax.Array], jax.Array]  # float image [H, W, 3] -> z [latent]
+Encoder = Callable[[dict[str, jax.Array]], jax.Array]  # one world's obs dict -> z [latent]
 
 
 def frozen_encoder(checkpoint) -> tuple[Encoder, int]:
@@ -34,13 +35,13 @@ def frozen_encoder(checkpoint) -> tuple[Encoder, int]:
     return vae_encoder(model, params), model.config.latent_dim
 
 
-def vae_encoder(model: VAE, params) -> Encoder:
+def vae_encoder(model: VAE, params, image_key: str = "pixels/rgb") -> Encoder:
     """The mean of q(z | x) of the image quantised as the training data were, with the
     parameters held constant."""
     params = jax.lax.stop_gradient(params)
 
-    def encode(image: jax.Array) -> jax.Array:
-        x = pretrain.to_float_images(to_uint8(image))[None]
+    def encode(obs: dict[str, jax.Array]) -> jax.Array:
+        x = pretrain.to_float_images(to_uint8(obs[image_key]))[None]
         return model.apply(params, x, method=VAE.encode)[0]
 
     return encode
@@ -70,7 +71,7 @@ class PolicyObservation(Wrapper):
         if self.kind == "privileged":
             parts = [obs["privileged_state"]]
         else:
-            parts = [jax.lax.stop_gradient(self.encode(obs[self.image_key]))]
+            parts = [jax.lax.stop_gradient(self.encode(obs))]
         parts += [jnp.ravel(obs[k]) for k in self.extra_keys]
         return {"state": jnp.concatenate(parts, axis=-1)}
 

@@ -56,6 +56,9 @@ class PPOConfig:
     value_layers: tuple[int, ...] = (64, 64)
     num_evals: int = 10
     num_eval_envs: int = 16
+    # False skips brax's evaluation rollouts (one compile fewer): progress records then carry
+    # the training metrics only. The smoke presets use it; the scores come from evaluate.
+    run_evals: bool = True
 
     def validate(self) -> None:
         require(
@@ -186,6 +189,7 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
         seed=seed + done_steps,  # a resumed run does not replay the same episodes
         num_evals=cfg.num_evals,
         num_eval_envs=cfg.num_eval_envs,
+        run_evals=cfg.run_evals,
         deterministic_eval=True,
         progress_fn=progress,
         save_checkpoint_path=str(folder / "checkpoints"),

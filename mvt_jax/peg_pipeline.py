@@ -1,0 +1,556 @@
+"""The peg task's pipeline behind `python train.py --config.task=peg`: a run folder and its stages.
+
+Stages: `collect` mixed heuristic/random episodes into shards on disk (resumable), `pretrain` Lee
+et al.'s representation once per entry of `representations` (the full model and its ablations),
+`ppo` on what each entry of `policies` sees (`latent`: the frozen z of every representation plus
+proprio; `privileged`: the hole-relative state, the upper bound), then `evaluate` every policy
+beside the scripted heuristic and random actions by insertion success, and write report.md.
+A finished stage is reused when the folder is opened again; an interrupted collection resumes at
+its first missing shard and PPO from its newest checkpoint (a representation interrupted
+mid-training starts again).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action, random_action
+from mvt_jax import config as config_lib
+from mvt_jax import peg_representation as rep
+from mvt_jax import viz
+from mvt_jax.config import require
+from mvt_jax.data import peg as peg_data
+from mvt_jax.policy import ppo
+from mvt_jax.policy.observation import PolicyObservation
+from mvt_jax.run_folder import log_metrics
+
+# The paper's ablations (Lee et al. Table II), as changes to the full model's config.
+ABLATIONS: dict[str, Callable] = {
+    "full": lambda m: m,
+    "no_haptics": lambda m: dataclasses.replace(
+        m, modalities=tuple(x for x in m.modalities if x != "ft")
+    ),
+    "no_vision": lambda m: dataclasses.replace(
+        m, modalities=tuple(x for x in m.modalities if x not in ("rgb", "depth"))
+    ),
+    "deterministic": lambda m: dataclasses.replace(m, fusion="deterministic"),
+}
+PEG_POLICIES = ("latent", "privileged")
+STAGES = ("collect", "pretrain", "ppo", "evaluate")
+
+
+@dataclasses.dataclass(frozen=True)
+class PegEvalConfig:
+    episodes: int = 64
+    steps: int = 100  # control steps per episode (the env's episode length)
+
+    def validate(self) -> None:
+        require(self.episodes >= 1, f"eval.episodes must be >= 1, got {self.episodes}")
+        require(self.steps >= 1, f"eval.steps must be >= 1, got {self.steps}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PegTrainConfig:
+    task: str = "peg"
+    preset: str = "quick"
+    run_dir: str = ""  # empty: runs/peg-<date>-<id>
+    seed: int = 0
+    env: PegConfig = dataclasses.field(default_factory=PegConfig)
+    data: peg_data.PegDataConfig = dataclasses.field(default_factory=peg_data.PegDataConfig)
+    representation: rep.RepresentationConfig = dataclasses.field(
+        default_factory=rep.RepresentationConfig
+    )
+    representations: tuple[str, ...] = ("full",)  # names of ABLATIONS to train
+    policies: tuple[str, ...] = ("latent", "privileged")  # PEG_POLICIES; () skips PPO
+    ppo: ppo.PPOConfig = dataclasses.field(
+        default_factory=lambda: ppo.PPOConfig(episode_length=100, discounting=0.97)
+    )
+    eval: PegEvalConfig = dataclasses.field(default_factory=PegEvalConfig)
+
+    def validate(self) -> None:
+        require(self.task == "peg", f"PegTrainConfig is the peg task, got task={self.task!r}")
+        self.env.validate()
+        require(self.env.image_size in (64, 128), "env.image_size must be 64 or 128 (the model's)")
+        require(
+            self.env.image_size == self.representation.model.image_size,
+            f"env.image_size ({self.env.image_size}) and representation.model.image_size "
+            f"({self.representation.model.image_size}) must match",
+        )
+        self.data.validate()
+        self.representation.validate()
+        unknown = [r for r in self.representations if r not in ABLATIONS]
+        require(not unknown, f"representations: unknown {unknown}; choose from {list(ABLATIONS)}")
+        require(len(self.representations) >= 1, "representations needs at least one entry")
+        unknown = [p for p in self.policies if p not in PEG_POLICIES]
+        require(not unknown, f"policies: unknown {unknown}; the peg task has {PEG_POLICIES}")
+        if self.policies:
+            self.ppo.validate()
+        self.eval.validate()
+
+
+def _preset(name: str, **fields) -> PegTrainConfig:
+    return dataclasses.replace(PegTrainConfig(preset=name), **fields)
+
+
+def _representation(**fields) -> rep.RepresentationConfig:
+    return dataclasses.replace(rep.RepresentationConfig(learning_rate=1e-3), **fields)
+
+
+# The representation trains at ~125 samples/s at 64x64 on 2 CPU cores (RESULTS.md) and the env
+# renders ~300 RGB-D frames/s there, so the CPU presets are small; `gpu` is the issue's scale
+# (>= 100k samples, every ablation, >= 1M PPO steps per policy) and `paper` the paper's 128 px.
+PRESETS = {
+    "cpu-smoke": lambda: _preset(
+        "cpu-smoke",
+        data=peg_data.PegDataConfig(num_episodes=4, episode_length=8, parallel_episodes=2),
+        representation=_representation(batch_size=8, epochs=1),
+        policies=("latent",),
+        ppo=ppo.PPOConfig(
+            num_timesteps=160,
+            num_envs=4,
+            episode_length=10,
+            unroll_length=5,
+            batch_size=4,
+            num_minibatches=2,
+            num_updates_per_batch=1,
+            num_evals=2,
+            num_eval_envs=2,
+            run_evals=False,
+            policy_layers=(16,),
+            value_layers=(16,),
+        ),
+        eval=PegEvalConfig(episodes=2, steps=10),
+    ),
+    "quick": lambda: _preset(
+        "quick",
+        data=peg_data.PegDataConfig(num_episodes=64, episode_length=50, parallel_episodes=32),
+        representation=_representation(batch_size=32, epochs=5),
+        ppo=ppo.PPOConfig(
+            num_timesteps=20_000,
+            num_envs=32,
+            episode_length=100,
+            batch_size=32,
+            num_minibatches=4,
+            num_evals=3,
+            num_eval_envs=16,
+            discounting=0.97,
+        ),
+        eval=PegEvalConfig(episodes=32, steps=100),
+    ),
+    "paper": lambda: _preset(
+        "paper",
+        env=PegConfig(image_size=128),
+        data=peg_data.PegDataConfig(num_episodes=2048, episode_length=50, parallel_episodes=512),
+        representation=rep.RepresentationConfig(
+            model=rep.MultimodalConfig(image_size=128), batch_size=64, epochs=20
+        ),
+        representations=tuple(ABLATIONS),
+        ppo=ppo.PPOConfig(
+            num_timesteps=2_000_000,
+            num_envs=2048,
+            episode_length=100,
+            batch_size=512,
+            num_minibatches=16,
+            num_evals=10,
+            num_eval_envs=256,
+            discounting=0.97,
+        ),
+        eval=PegEvalConfig(episodes=256, steps=100),
+    ),
+    "gpu": lambda: _preset(
+        "gpu",
+        data=peg_data.PegDataConfig(num_episodes=2048, episode_length=50, parallel_episodes=1024),
+        representation=_representation(batch_size=256, epochs=20),
+        representations=tuple(ABLATIONS),
+        ppo=ppo.PPOConfig(
+            num_timesteps=2_000_000,
+            num_envs=4096,
+            episode_length=100,
+            batch_size=512,
+            num_minibatches=32,
+            num_evals=10,
+            num_eval_envs=256,
+            discounting=0.97,
+        ),
+        eval=PegEvalConfig(episodes=1024, steps=100),
+    ),
+}
+
+
+def make_config(preset: str, overrides) -> PegTrainConfig:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {list(PRESETS)}")
+    cfg = config_lib.apply_overrides(PRESETS[preset](), overrides)
+    cfg.validate()
+    return cfg
+
+
+def representation_config(cfg: PegTrainConfig, name: str) -> rep.RepresentationConfig:
+    """The representation config of one ablation (seeded like the full model)."""
+    model = ABLATIONS[name](cfg.representation.model)
+    return dataclasses.replace(cfg.representation, model=model, seed=cfg.seed)
+
+
+# --- stages ---------------------------------------------------------------------------------
+def stage_collect(folder: Path, cfg: PegTrainConfig) -> dict:
+    start = time.perf_counter()
+    data = peg_data.collect(
+        PegInsertion(cfg.env), cfg.data, cfg.seed, shard_folder=folder / "data" / "peg"
+    )
+    seconds = time.perf_counter() - start
+    log_metrics(
+        folder,
+        {
+            "stage": "collect",
+            "data/samples": int(data["action"].shape[0]),
+            "data/seconds": seconds,  # reading shards back counts too
+            "data/contact_fraction": float(np.mean(data["contact_next"])),
+            "data/success_fraction": float(np.mean(data["success"])),
+        },
+    )
+    return data
+
+
+def summarise_dataset(data: dict, cfg: PegTrainConfig) -> str:
+    size = data["rgb"].shape[1]
+    return "\n".join(
+        [
+            f"{cfg.data.num_episodes} episodes x {cfg.data.episode_length} steps = "
+            f"{data['action'].shape[0]} samples ({len(data['train_index'])} train / "
+            f"{len(data['val_index'])} validation, split by episode), {size}x{size} RGB-D",
+            f"heuristic episodes {np.mean(data['scripted']):.0%}, samples in contact "
+            f"{np.mean(data['contact_next']):.0%}, samples inserted {np.mean(data['success']):.0%}",
+        ]
+    )
+
+
+def representation_folder(folder: Path, name: str) -> Path:
+    return folder / "representations" / name
+
+
+def stage_pretrain(folder: Path, cfg: PegTrainConfig, data: dict) -> dict[str, Path]:
+    """Trains (or reuses) every representation; returns {name: checkpoint folder}."""
+    done = {}
+    for name in cfg.representations:
+        out = representation_folder(folder, name)
+        finished = out / "finished.json"
+        if finished.exists():
+            print(f"[pretrain] reusing {out}")
+        else:
+            start = time.perf_counter()
+            _, history = rep.train(
+                data,
+                representation_config(cfg, name),
+                out,
+                log=lambda r, name=name: log_metrics(folder, dict(r, model=name)),
+            )
+            finished.write_text(
+                json.dumps(
+                    {"train_seconds": time.perf_counter() - start, "history": history}, indent=2
+                )
+            )
+            viz.metric_panels(
+                history, representation_panels(history), folder / "figures" / f"{name}.png", name
+            )
+        done[name] = out
+    return done
+
+
+def representation_panels(history: list[dict]) -> dict[str, list[str]]:
+    """What the representation's figure shows: loss terms, then held-out quality."""
+    terms = sorted(k for k in history[0] if k.startswith("train/loss/"))
+    return {
+        "train loss terms": terms,
+        "validation loss": ["val/loss"],
+        "contact / pairing (val)": [
+            "val/contact_auroc",
+            "val/contact_accuracy",
+            "val/pairing_accuracy",
+        ],
+        "flow EPE on moving px (val)": ["val/flow_epe", "val/flow_epe_zero_baseline"],
+        "next-pose MSE (val)": ["val/ee_mse"],
+    }
+
+
+def frozen_encoder(checkpoint: Path):
+    """(encode(obs) -> z, latent size): the posterior mean of a saved representation for one
+    world's raw peg observation, RGB quantised as the dataset stores it, params constant."""
+    model, params, _ = rep.load_representation(checkpoint)
+    params = jax.lax.stop_gradient(params)
+
+    def encode(obs):
+        batch = {
+            "rgb": jnp.round(jnp.clip(obs["pixels/rgb"], 0.0, 1.0) * 255.0)[None] / 255.0,
+            "depth": obs["pixels/depth"][None],
+            "ft": obs["ft"][None],
+            "proprio": obs["proprio"][None],
+        }
+        mean = model.apply({"params": params}, batch, None, method=type(model).encode)[1]
+        return mean[0]
+
+    return encode, model.config.latent_dim
+
+
+def policy_name(kind: str, representation: str | None = None) -> str:
+    return f"ppo-latent-{representation}" if kind == "latent" else f"ppo-{kind}"
+
+
+def acting_env(cfg: PegTrainConfig, episode_length: int | None = None) -> PegInsertion:
+    """The env policies act in: no flow labels (nothing reads them outside the dataset)."""
+    env_cfg = dataclasses.replace(cfg.env, flow_labels=False)
+    if episode_length is not None:
+        env_cfg = dataclasses.replace(env_cfg, episode_length=episode_length)
+    return PegInsertion(env_cfg)
+
+
+def policy_env(cfg: PegTrainConfig, name: str, representations: dict[str, Path], env=None):
+    """The peg env as the PPO policy `name` sees it (actions already in [-1, 1])."""
+    env = env or acting_env(cfg)
+    if name == "ppo-privileged":
+        return PolicyObservation(env, "privileged")
+    encode = frozen_encoder(representations[name.removeprefix("ppo-latent-")])[0]
+    return PolicyObservation(env, "latent", encode, extra_keys=("proprio",))
+
+
+def policy_names(cfg: PegTrainConfig) -> list[str]:
+    names = []
+    for kind in cfg.policies:
+        if kind == "latent":
+            names += [policy_name(kind, r) for r in cfg.representations]
+        else:
+            names.append(policy_name(kind))
+    return names
+
+
+def stage_ppo(folder: Path, cfg: PegTrainConfig, representations: dict[str, Path]) -> dict:
+    trained = {}
+    for name in policy_names(cfg):
+        kind = "privileged" if name == "ppo-privileged" else "latent"
+        run_cfg = dataclasses.replace(cfg.ppo, observation=kind)
+        trained[name] = ppo.train(
+            policy_env(cfg, name, representations),
+            run_cfg,
+            folder / "ppo" / name,
+            seed=cfg.seed,
+            log=lambda r, name=name: log_metrics(folder, dict(r, stage="ppo", policy=name)),
+            desc=name,
+        )
+        viz.ppo_curve(folder / "ppo" / name / "progress.jsonl", folder / "figures" / f"{name}.png")
+    return trained
+
+
+# A peg policy acts on one world's State (the heuristic reads the env's privileged info).
+StatePolicy = Callable[[object, jax.Array], jax.Array]
+
+
+def success_rates(
+    env: PegInsertion, policies: dict[str, StatePolicy], episodes: int, steps: int, seed: int
+) -> dict[str, dict]:
+    """{policy: {success_at_end, ever_inserted, median_first_success_step}} over `episodes`
+    episodes of `steps` control steps each; every policy meets the same worlds (same keys).
+
+    One compiled program for all policies: the env step is traced once and each world picks
+    its policy with lax.switch (every policy's action is computed for every world, which costs
+    less than compiling the peg env once per policy).
+    """
+    names = list(policies)
+    branches = [policies[n] for n in names]
+
+    def run(index, key):
+        k_reset, k_act = jax.random.split(key)
+        state = env.reset(k_reset)
+
+        def body(state, key):
+            action = jax.lax.switch(index, branches, state, key)
+            state = env.step(state, action)
+            return state, state.metrics["success"]
+
+        return jax.lax.scan(body, state, jax.random.split(k_act, steps))[1]
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    every = jax.jit(jax.vmap(jax.vmap(run, (None, 0)), (0, None)))
+    done = np.asarray(every(jnp.arange(len(names)), keys)) > 0  # [policies, episodes, steps]
+    rates = {}
+    for name, d in zip(names, done, strict=True):
+        ever = d.any(1)
+        first = np.argmax(d, 1)[ever] + 1
+        rates[name] = {
+            "success_at_end": float(d[:, -1].mean()),
+            "ever_inserted": float(ever.mean()),
+            "median_first_success_step": float(np.median(first)) if ever.any() else None,
+        }
+    return rates
+
+
+def run_policies(cfg: PegTrainConfig, env: PegInsertion, policies: dict[str, Path]) -> dict:
+    scored: dict[str, StatePolicy] = {
+        "heuristic": lambda state, key: heuristic_action(env, state),
+        "random": lambda state, key: random_action(key),
+    }
+    for name, policy_dir in policies.items():
+        wrapped = policy_env(cfg, name, _representations_of(policy_dir), env)
+        act = ppo.load_policy(policy_dir)[0]
+        scored[name] = lambda state, key, act=act, wrapped=wrapped: act(
+            wrapped.observe(state.obs), key
+        )
+    return scored
+
+
+def _representations_of(policy_dir: Path) -> dict[str, Path]:
+    """The representation folders of the run that holds a PPO policy folder."""
+    run = Path(policy_dir).resolve().parents[2]  # RUN/ppo/NAME/policy
+    return {p.name: p for p in (run / "representations").glob("*") if p.is_dir()}
+
+
+def eval_env(cfg: PegTrainConfig, eval_cfg: PegEvalConfig) -> PegInsertion:
+    return acting_env(cfg, eval_cfg.steps)
+
+
+def rollout_frames(env: PegInsertion, policy: StatePolicy, rng: jax.Array, steps: int):
+    """The env's own rendered RGB frames [steps + 1, H, W, 3] of one episode (for a GIF)."""
+    k_reset, k_act = jax.random.split(rng)
+
+    def body(state, key):
+        state = env.step(state, policy(state, key))
+        return state, state.obs["pixels/rgb"]
+
+    @jax.jit
+    def run(k_reset, k_act):
+        state = env.reset(k_reset)
+        frames = jax.lax.scan(body, state, jax.random.split(k_act, steps))[1]
+        return jnp.concatenate([state.obs["pixels/rgb"][None], frames])
+
+    return np.asarray(run(k_reset, k_act))
+
+
+def score_run(cfg: PegTrainConfig, policies: dict[str, Path], eval_cfg=None) -> list[dict]:
+    """Insertion success of the heuristic, random actions and every PPO policy, same worlds."""
+    eval_cfg = eval_cfg or cfg.eval
+    env = eval_env(cfg, eval_cfg)
+    rates = success_rates(
+        env, run_policies(cfg, env, policies), eval_cfg.episodes, eval_cfg.steps, cfg.seed + 1
+    )
+    rows = []
+    for name, rate in rates.items():
+        row = {"policy": name, **rate}
+        if name in policies:
+            meta = json.loads((Path(policies[name]) / "policy.json").read_text())
+            row["train_seconds"] = meta["train_seconds"]
+        rows.append(row)
+    return rows
+
+
+def load_run(folder: Path) -> tuple[PegTrainConfig, dict[str, Path], dict[str, Path]]:
+    """(config, finished representations, finished PPO policies) of a peg run folder."""
+    folder = Path(folder)
+    cfg = config_lib.from_dict(PegTrainConfig, json.loads((folder / "config.json").read_text()))
+    representations = {
+        r: representation_folder(folder, r)
+        for r in cfg.representations
+        if (representation_folder(folder, r) / "finished.json").exists()
+    }
+    policies = {
+        name: ppo.policy_folder(folder / "ppo" / name)
+        for name in policy_names(cfg)
+        if (ppo.policy_folder(folder / "ppo" / name) / "policy.json").exists()
+    }
+    return cfg, representations, policies
+
+
+def representation_rows(representations: dict[str, Path]) -> list[dict]:
+    """The best validation epoch's quality scores of each representation."""
+    keys = ("contact_auroc", "pairing_accuracy", "ee_mse", "flow_epe", "flow_epe_zero_baseline")
+    rows = []
+    for name, path in representations.items():
+        meta = json.loads((path / "model.json").read_text())
+        finished = json.loads((path / "finished.json").read_text())
+        row = {"representation": name, "best_epoch": meta["epoch"]}
+        row.update({k: meta.get(f"val/{k}") for k in keys})
+        row["train_seconds"] = finished["train_seconds"]
+        rows.append(row)
+    return rows
+
+
+def _fmt(value, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalConfig) -> str:
+    lines = [
+        "## Representations (held-out episodes, best validation epoch)",
+        "",
+        "| representation | epoch | contact AUROC | pairing acc. | next-pose MSE | flow EPE (px)"
+        " | zero-flow EPE | train s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rep_rows:
+        lines.append(
+            f"| {r['representation']} | {r['best_epoch']} | {_fmt(r['contact_auroc'])} | "
+            f"{_fmt(r['pairing_accuracy'])} | {_fmt(r['ee_mse'], 4)} | {_fmt(r['flow_epe'])} | "
+            f"{_fmt(r['flow_epe_zero_baseline'])} | {r['train_seconds']:.0f} |"
+        )
+    lines += [
+        "",
+        f"## Insertion success ({eval_cfg.episodes} episodes x {eval_cfg.steps} control steps)",
+        "",
+        "| policy | inserted at the end | ever inserted | median first step |",
+        "|---|---:|---:|---:|",
+    ]
+    for r in rows:
+        step = r["median_first_success_step"]
+        lines.append(
+            f"| {r['policy']} | {r['success_at_end']:.1%} | {r['ever_inserted']:.1%} | "
+            f"{'-' if step is None else f'{step:.0f}'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Path:
+    """Runs the stages up to `stop_after` into the (opened) run folder; returns it."""
+    cfg.validate()
+    require(stop_after in STAGES, f"stop_after must be one of {STAGES}, got {stop_after!r}")
+    print(f"run folder: {folder}")
+    data = stage_collect(folder, cfg)
+    summary = summarise_dataset(data, cfg)
+    print(summary)
+    if stop_after == "collect":
+        return folder
+    representations = stage_pretrain(folder, cfg, data)
+    del data  # the PPO and evaluation stages do not read the dataset
+    rep_rows = representation_rows(representations)
+    if stop_after == "pretrain":
+        return folder
+    policies = stage_ppo(folder, cfg, representations)
+    if stop_after == "ppo":
+        return folder
+    path = folder / "eval.json"
+    rows = json.loads(path.read_text())["rows"] if path.exists() else None
+    if rows is not None and [r["policy"] for r in rows] == ["heuristic", "random", *policies]:
+        print(f"[eval] reusing {path}")
+    else:
+        rows = score_run(cfg, policies)
+        path.write_text(json.dumps({"eval": config_lib.to_dict(cfg.eval), "rows": rows}, indent=2))
+        log_metrics(
+            folder,
+            {"stage": "eval", **{f"eval/{r['policy']}/success": r["success_at_end"] for r in rows}},
+        )
+    tables = markdown_tables(rep_rows, rows, cfg.eval)
+    print(tables)
+    report = folder / "report.md"
+    report.write_text(
+        f"# {folder.name}\n\npeg task, preset `{cfg.preset}`, seed {cfg.seed}, "
+        f"{cfg.env.peg_shape} peg\n\n## Dataset\n\n"
+        + "\n".join(f"- {line}" for line in summary.splitlines())
+        + "\n\n"
+        + tables
+    )
+    print(f"wrote {report}")
+    return folder

@@ -1,0 +1,61 @@
+"""A run's folder: where train.py writes config.json, metrics.jsonl, TensorBoard events,
+checkpoints, figures and report.md, for every task."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import secrets
+from pathlib import Path
+
+from tensorboardX import SummaryWriter
+
+from mvt_jax import config as config_lib
+
+
+def run_folder(cfg) -> Path:
+    """The run's folder: cfg.run_dir, or a new runs/<task>-<date>-<id>."""
+    if cfg.run_dir:
+        return Path(cfg.run_dir)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{cfg.task}-{stamp}-{secrets.token_hex(2)}"
+
+
+def open_run(cfg) -> Path:
+    """Creates (or reopens, to resume) the run folder and writes config.json.
+
+    Reopening a folder made with other settings is an error: its finished stages would not
+    belong to this config.
+    """
+    folder = run_folder(cfg)
+    path = folder / "config.json"
+    saved = config_lib.to_dict(cfg)
+    if path.exists() and json.loads(path.read_text()) != saved:
+        raise ValueError(
+            f"{path} holds a different config; resume with the same settings or choose another "
+            "--config.run_dir"
+        )
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(saved, indent=2))
+    return folder
+
+
+_TENSORBOARD: dict[Path, SummaryWriter] = {}
+
+
+def log_metrics(folder: Path, record: dict) -> None:
+    """Appends the record to folder/metrics.jsonl and its numbers to TensorBoard (folder/tb):
+    tags are <model or policy or stage>/<key>, x is the record's step (PPO) or epoch (study)."""
+    with open(folder / "metrics.jsonl", "a") as f:
+        f.write(json.dumps(record) + "\n")
+    writer = _TENSORBOARD.get(folder)
+    if writer is None:
+        writer = _TENSORBOARD[folder] = SummaryWriter(str(folder / "tb"))
+    prefix = record.get("model") or record.get("policy") or record.get("stage", "run")
+    if "phase" in record:
+        prefix = f"{prefix}/{record['phase']}"
+    step = int(record.get("step", record.get("epoch", 0)))
+    for key, value in record.items():
+        if isinstance(value, int | float) and key not in ("step", "epoch", "phase_index"):
+            writer.add_scalar(f"{prefix}/{key}", value, step)
+    writer.flush()

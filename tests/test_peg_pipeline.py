@@ -1,0 +1,139 @@
+"""`train.py --config.task=peg` end to end on the cpu-smoke preset, resuming, shards, eval.py."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import eval as eval_cli
+import train as train_cli
+from envs.peg_insertion import PegInsertion
+from mvt_jax import peg_pipeline, pipeline
+from mvt_jax import peg_representation as rep
+from mvt_jax.data import peg as peg_data
+from mvt_jax.models.multimodal import MultimodalModel
+
+
+@pytest.fixture(scope="module")
+def peg_run(tmp_path_factory):
+    """One cpu-smoke peg run: its folder and the printed output."""
+    run = tmp_path_factory.mktemp("peg") / "run"
+    argv = ["--preset", "cpu-smoke", "--config.task=peg", f"--config.run_dir={run}"]
+    assert train_cli.main(argv) == 0
+    return run, argv
+
+
+def test_train_writes_a_complete_peg_run_folder(peg_run):
+    run, _ = peg_run
+    for name in (
+        "config.json",
+        "metrics.jsonl",
+        "report.md",
+        "data/peg/shard-00000.npz",
+        "data/peg/shard-00001.json",
+        "representations/full/model.json",
+        "representations/full/finished.json",
+        "figures/full.png",
+        "ppo/ppo-latent-full/policy/policy.json",
+        "eval.json",
+    ):
+        assert (run / name).exists(), name
+    rows = {r["policy"]: r for r in json.loads((run / "eval.json").read_text())["rows"]}
+    assert set(rows) == {"heuristic", "random", "ppo-latent-full"}
+    for row in rows.values():
+        assert 0.0 <= row["success_at_end"] <= row["ever_inserted"] <= 1.0
+    report = (run / "report.md").read_text()
+    assert "| full |" in report and "| ppo-latent-full |" in report
+    stages = {json.loads(line).get("stage") for line in open(run / "metrics.jsonl")}
+    assert {"collect", "ppo", "eval"} <= stages
+
+
+def test_a_second_run_on_the_folder_reuses_every_stage(peg_run, capsys):
+    run, argv = peg_run
+    capsys.readouterr()
+    assert train_cli.main(argv) == 0
+    out = capsys.readouterr().out
+    for line in (
+        "[collect] reusing 2 of 2 shards",
+        "[pretrain] reusing",
+        "[ppo] reusing",
+        "[eval] reusing",
+    ):
+        assert line in out
+
+
+def test_an_interrupted_collection_resumes_at_its_missing_shard(peg_run, tmp_path):
+    """A lost shard is collected again, bit for bit; the others are read back."""
+    run, _ = peg_run
+    cfg = pipeline.load_run(run)[0]
+    shards = run / "data" / "peg"
+    kept = tmp_path / "shards"
+    kept.mkdir()
+    for path in shards.glob("shard-00000.*"):
+        (kept / path.name).write_bytes(path.read_bytes())
+    env = PegInsertion(cfg.env)
+    resumed = peg_data.collect(env, cfg.data, cfg.seed, progress=False, shard_folder=kept)
+    full = peg_data.collect(env, cfg.data, cfg.seed, progress=False, shard_folder=shards)
+    assert (kept / "shard-00001.npz").exists()
+    for key in ("rgb", "depth", "ft", "flow", "action", "unpaired_index", "val_index"):
+        np.testing.assert_array_equal(resumed[key], full[key], err_msg=key)
+
+
+def test_the_peg_latent_is_the_frozen_representation_of_the_observation(peg_run):
+    run, _ = peg_run
+    checkpoint = run / "representations" / "full"
+    encode, latent = peg_pipeline.frozen_encoder(checkpoint)
+    model, params, _ = rep.load_representation(checkpoint)
+    cfg = pipeline.load_run(run)[0]
+    obs = jax.jit(PegInsertion(cfg.env).reset)(jax.random.PRNGKey(1)).obs
+    z = jax.jit(encode)(obs)
+    assert z.shape == (latent,)
+    batch = {
+        "rgb": jnp.round(obs["pixels/rgb"] * 255.0)[None] / 255.0,
+        "depth": obs["pixels/depth"][None],
+        "ft": obs["ft"][None],
+        "proprio": obs["proprio"][None],
+    }
+    expected = model.apply({"params": params}, batch, None, method=MultimodalModel.encode)[1][0]
+    np.testing.assert_allclose(z, expected, rtol=1e-5, atol=1e-6)
+    grad = jax.grad(lambda rgb: jnp.sum(encode({**obs, "pixels/rgb": rgb})))(obs["pixels/rgb"])
+    assert np.all(np.isfinite(grad))
+
+
+def test_eval_scores_a_peg_run_and_writes_a_gif(peg_run, capsys):
+    run, _ = peg_run
+    assert eval_cli.main([str(run), "--runs", "2", "--steps", "10", "--gif-steps", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "heuristic" in out and "ppo-latent-full" in out and "Insertion success" in out
+    assert (run / "figures" / "rollout-ppo-latent-full.gif").exists()
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("env.image_size=32", "image_size must be 64 or 128"),
+        ("representations=full,no_touch", "unknown"),
+        ("policies=pixels", "the peg task has"),
+        ("representation.model.image_size=128", "must match"),
+    ],
+)
+def test_bad_peg_configs_are_refused_before_anything_runs(override, message):
+    with pytest.raises(ValueError, match=message):
+        pipeline.make_config("cpu-smoke", ["task=peg", override])
+
+
+def test_the_cli_refuses_group_only_options_for_peg(capsys):
+    assert train_cli.main(["--config.task=peg", "--models", "vae1"]) == 2
+    assert "peg task has none" in capsys.readouterr().err
+    assert train_cli.main(["--config.task=walk"]) == 2
+    assert "task must be one of" in capsys.readouterr().err
+
+
+def test_every_peg_preset_is_valid():
+    for name in peg_pipeline.PRESETS:
+        cfg = pipeline.make_config(name, ["task=peg"])
+        assert cfg.preset == name and cfg.task == "peg"
