@@ -14,7 +14,7 @@ DEST=${1:?usage: group_study_gpu.sh DEST VARIANT [overrides...]}
 NAME=${2:?usage: group_study_gpu.sh DEST VARIANT [overrides...]}
 shift 2
 RUNS=${RUNS:-runs/gpu-study}
-PRESET=${PRESET:-gpu}
+PRESET=${PRESET:-paper}
 RUN="$RUNS/$NAME"
 LOGS="$DEST/$NAME-logs"
 mkdir -p "$LOGS" "$RUNS"

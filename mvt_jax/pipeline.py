@@ -80,6 +80,15 @@ _SMALL_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency
 # against a per-pixel image MSE collapses q(z|x) onto the prior, so z carries nothing) and the
 # periodic action loss (0.73 of perfect against MSE's 0.58 for the same CNN on CPU).
 _LEARNING_STUDY = {"learning_rate": 1e-3, "kl_weight": 1e-4, "action_loss": "wrapped"}
+# PPO at GPU scale: 4,096 envs, 40,960 env steps per iteration, 4 x 4 minibatch updates each.
+_GPU_PPO = ppo.PPOConfig(
+    num_timesteps=3_000_000,
+    num_envs=4096,
+    batch_size=1024,
+    num_minibatches=4,
+    num_evals=5,
+    num_eval_envs=256,
+)
 PRESETS = {
     "cpu-smoke": lambda: _preset(
         "cpu-smoke",
@@ -114,20 +123,23 @@ PRESETS = {
         ),
         ppo=ppo.PPOConfig(num_timesteps=200_000, num_evals=5),
     ),
+    # Ma's study as the report ran it (all four models, 150 epochs, Adam 1e-4, KL weight 8,
+    # ReLU image output) at 64x64, then PPO (4,096 envs) on the latent, privileged state, pixels.
     "paper": lambda: _preset(
-        "paper", study=group_study.StudyConfig(vae=VAEConfig(image_activation="relu"))
+        "paper",
+        study=group_study.StudyConfig(vae=VAEConfig(image_activation="relu")),
+        policies=("latent", "privileged", "pixels"),
+        ppo=_GPU_PPO,
     ),
+    # The one-command GPU pipeline (issue 4: data, VAE, PPO, evaluation in minutes): 64x64, 4x the
+    # report's data, the joint VAE with the settings that learn, PPO on its latent at 4,096 envs.
     "gpu": lambda: _preset(
         "gpu",
-        policies=("latent", "privileged", "pixels"),
-        ppo=ppo.PPOConfig(
-            num_timesteps=5_000_000,
-            num_envs=4096,
-            batch_size=512,
-            num_minibatches=32,
-            num_evals=10,
-            num_eval_envs=256,
+        data=group_data.GroupDataConfig(num_runs=400, zero_action_target=2000),
+        study=group_study.StudyConfig(
+            models=("vae1",), epochs=30, batch_size=256, **_LEARNING_STUDY
         ),
+        ppo=_GPU_PPO,
     ),
 }
 

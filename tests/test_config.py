@@ -74,8 +74,10 @@ def test_make_config_validates_before_anything_runs(override, match):
 def test_presets_are_valid_and_distinct():
     configs = {name: pipeline.make_config(name) for name in pipeline.PRESETS}
     assert configs["cpu-smoke"].env.image_size < GroupConfig().image_size
-    assert configs["gpu"].data.num_runs == 100 and configs["gpu"].data.steps_per_run == 64
+    assert configs["paper"].data.num_runs == 100 and configs["paper"].data.steps_per_run == 64
+    assert configs["paper"].study.models == ("vae1", "vae2", "vae3", "cnn")
     assert configs["quick"].policies == ("latent",)  # the default trains PPO on the latent
-    assert set(configs["gpu"].policies) == {"latent", "privileged", "pixels"}
+    assert configs["gpu"].policies == ("latent",) and configs["gpu"].ppo.num_envs == 4096
+    assert set(configs["paper"].policies) == {"latent", "privileged", "pixels"}
     with pytest.raises(ValueError, match="unknown preset"):
         pipeline.make_config("huge")
