@@ -21,7 +21,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-from timing import compile_timed, header, timed, write_json
+from timing import compile_timed, header, peak_memory_bytes, timed, write_json
 
 from envs.group_orientation import GroupConfig, GroupOrientation
 
@@ -68,6 +68,7 @@ def measure(env: GroupOrientation, worlds: int, steps: int, reps: int) -> dict:
         "env_steps_per_s": worlds * steps / run_s,
         "render_compile_s": render_compile_s,
         "render_images_per_s": worlds * steps / render_s,
+        "peak_memory_bytes": peak_memory_bytes(),
     }
 
 

@@ -32,7 +32,7 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import rollout  # noqa: E402
-from timing import compile_timed, header, timed, write_json  # noqa: E402
+from timing import compile_timed, header, peak_memory_bytes, timed, write_json  # noqa: E402
 
 from envs.peg_insertion import PegConfig, PegInsertion  # noqa: E402
 
@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
             for images, env in ((False, physics_env), (True, image_env)):
                 row = {"shape": shape, "worlds": worlds, "images": images}
                 row.update(mjx_control_steps(env, worlds, args.steps, args.reps))
-                row.update(peers)
+                row.update(peers, peak_memory_bytes=peak_memory_bytes())
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     write_json(args.json, head, rows)

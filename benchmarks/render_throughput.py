@@ -34,7 +34,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 from mujoco import mjx  # noqa: E402
-from timing import compile_timed, header, timed, write_json  # noqa: E402
+from timing import compile_timed, header, peak_memory_bytes, timed, write_json  # noqa: E402
 
 from envs.primitives import FREE_BODIES, primitives_xml  # noqa: E402
 from mvt_jax.render import RenderConfig, Renderer  # noqa: E402
@@ -182,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
                         row["ratio_to_mjx_ray"] = (
                             row["images_per_s"] / row["mjx_ray_depth_images_per_s"]
                         )
+            row["peak_memory_bytes"] = peak_memory_bytes()
             rows.append(row)
             print(json.dumps(row), flush=True)
             del data

@@ -30,6 +30,13 @@ def timed(compiled, *args, reps: int) -> float:
     return statistics.median(times)
 
 
+def peak_memory_bytes() -> int | None:
+    """The accelerator's peak bytes in use so far in this process (None where the backend does
+    not report it, e.g. CPU). Rows measured in increasing size read as that size's peak."""
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
 def header(benchmark: str, **fields) -> dict:
     device = jax.devices()[0]
     return {

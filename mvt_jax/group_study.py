@@ -22,8 +22,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from envs.conversation import wrap_angle
+from mvt_jax import augment, losses, pretrain
 from mvt_jax import config as config_lib
-from mvt_jax import losses, pretrain
 from mvt_jax.config import require
 from mvt_jax.data.group import to_uint8
 from mvt_jax.models.cnn import CNNPolicy, ConvConfig
@@ -52,6 +52,9 @@ class StudyConfig:
     # a speaker behind the robot (targets near +pi and -pi) is one target, not two that average
     # to 0; the policy then applies the prediction wrapped into [-pi, pi].
     action_loss: str = "mse"
+    # "dihedral": each training image in one of the 8 symmetries of the square, the label negated
+    # when mirrored (exact for the centred top-down view: mvt_jax/augment.py); "none": as stored.
+    augment: str = "none"
     vae: VAEConfig = dataclasses.field(default_factory=VAEConfig)
     cnn: ConvConfig = dataclasses.field(default_factory=ConvConfig)
 
@@ -65,6 +68,10 @@ class StudyConfig:
         require(
             self.action_loss in ACTION_LOSSES,
             f"study.action_loss must be one of {ACTION_LOSSES}, got {self.action_loss!r}",
+        )
+        require(
+            self.augment in augment.AUGMENTATIONS,
+            f"study.augment must be one of {augment.AUGMENTATIONS}, got {self.augment!r}",
         )
         for name in ("kl_weight", "image_weight", "action_weight", "l2"):
             require(getattr(self, name) >= 0, f"study.{name} must be >= 0")
@@ -210,6 +217,7 @@ def _fit_logged(name, params, model, phase_list, cfg, data, split, seed, log):
         seed=seed,
         log=lambda record: log(dict(record, stage="pretrain", model=name)),
         desc=name,
+        augment=augment.dihedral if cfg.augment == "dihedral" else None,
     )
     return params, history, time.perf_counter() - start
 

@@ -85,6 +85,12 @@ class PegTrainConfig:
             f"({self.representation.model.image_size}) must match",
         )
         self.data.validate()
+        worlds = min(self.data.parallel_episodes, self.data.num_episodes)
+        require(
+            worlds % jax.local_device_count() == 0,
+            f"data.parallel_episodes ({worlds} worlds per chunk) must be divisible by the "
+            f"{jax.local_device_count()} local devices (collection splits them)",
+        )
         self.representation.validate()
         unknown = [r for r in self.representations if r not in ABLATIONS]
         require(not unknown, f"representations: unknown {unknown}; choose from {list(ABLATIONS)}")

@@ -15,6 +15,7 @@ import json
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from envs.conversation import ConversationConfig
@@ -53,6 +54,12 @@ class TrainConfig:
         )
         self.env.validate()
         self.data.validate()
+        devices = jax.local_device_count()
+        require(
+            self.data.num_runs % devices == 0,
+            f"data.num_runs={self.data.num_runs} must be divisible by the {devices} local devices "
+            "(collection splits the runs over them)",
+        )
         self.study.validate()
         unknown = [k for k in self.policies if k not in OBSERVATIONS]
         require(not unknown, f"policies: unknown {unknown}; choose from {list(OBSERVATIONS)}")

@@ -81,16 +81,19 @@ def make_loss(terms_fn: TermsFn, weights: Mapping[str, float], l2: float, regula
     return loss
 
 
-def make_step(loss_fn, optimizer, mesh=None):
+def make_step(loss_fn, optimizer, mesh=None, augment=None):
     """(state, images [N,...] uint8, targets [N], index [B] int32) -> (state, metrics): one
     optimiser step on the mini-batch gathered by index (the data stay on device). With a `data`
-    mesh (mvt_jax.sharding) the gathered batch is split over its devices."""
+    mesh (mvt_jax.sharding) the gathered batch is split over its devices. `augment(images,
+    targets, rng) -> (images, targets)` transforms each training batch (mvt_jax.augment)."""
 
     def step(state: TrainState, images, targets, index):
         rng, step_rng = jax.random.split(state.rng)
-        batch_images, batch_targets = sharding.split_batch(
-            (to_float_images(images[index]), targets[index]), mesh
-        )
+        batch_images, batch_targets = to_float_images(images[index]), targets[index]
+        if augment is not None:
+            step_rng, aug_rng = jax.random.split(step_rng)
+            batch_images, batch_targets = augment(batch_images, batch_targets, aug_rng)
+        batch_images, batch_targets = sharding.split_batch((batch_images, batch_targets), mesh)
         grads, metrics = jax.grad(loss_fn, has_aux=True)(
             state.params, batch_images, batch_targets, step_rng
         )
@@ -101,7 +104,7 @@ def make_step(loss_fn, optimizer, mesh=None):
     return step
 
 
-def make_epoch(loss_fn, optimizer, scan: bool | None = None, step=None, mesh=None):
+def make_epoch(loss_fn, optimizer, scan: bool | None = None, step=None, mesh=None, augment=None):
     """(state, images, targets, batches [S, B]) -> (state, mean metrics) over S steps.
 
     On accelerators the epoch is one jitted lax.scan (no per-step dispatch). On CPU it is a
@@ -109,7 +112,7 @@ def make_epoch(loss_fn, optimizer, scan: bool | None = None, step=None, mesh=Non
     to 28x (sub-pixel) slower inside a while loop than as a top-level program (RESULTS.md).
     `scan` forces either; `step` replaces make_step's (tests wrap it to count traces).
     """
-    step = step or make_step(loss_fn, optimizer, mesh)
+    step = step or make_step(loss_fn, optimizer, mesh, augment)
     if scan is None:
         scan = jax.default_backend() != "cpu"
     if scan:
@@ -209,6 +212,7 @@ def fit(
     log: Callable[[dict], None] = lambda record: None,
     desc: str = "train",
     mesh="auto",
+    augment=None,
 ):
     """Trains params through the phases in order; returns (params, history).
 
@@ -216,9 +220,9 @@ def fit(
     fresh optimizer (the report reloads weights between phases) and ends on its best validation
     parameters when select_best is set. history: one dict of metrics per epoch.
     mesh: "auto" splits each batch over all local devices (data parallel, sharding.data_mesh);
-    None keeps one device; or a 1-D `data` Mesh.
+    None keeps one device; or a 1-D `data` Mesh. augment: see make_step (training batches only).
     """
-    mesh = sharding.data_mesh() if mesh == "auto" else mesh
+    mesh = sharding.resolve(mesh)
     sharding.check_batch(batch_size, mesh)
     if len(train_index) < batch_size:
         raise ValueError(
@@ -232,7 +236,10 @@ def fit(
     for phase_number, phase in enumerate(phases):
         optimizer = make_optimizer(params, learning_rate, phase.trainable)
         epoch_fn = make_epoch(
-            make_loss(terms_fn, phase.weights, l2, regulariser), optimizer, mesh=mesh
+            make_loss(terms_fn, phase.weights, l2, regulariser),
+            optimizer,
+            mesh=mesh,
+            augment=augment,
         )
         key, phase_key = jax.random.split(key)
         state = sharding.replicate(

@@ -1,7 +1,8 @@
 """Data parallelism with JAX's own sharding: a 1-D `data` mesh over the local devices.
 
 Parameters and optimiser state are replicated; each mini-batch is split along its first axis, so
-XLA's SPMD partitioner runs one slice per device and all-reduces the gradients. With one device
+XLA's SPMD partitioner runs one slice per device and all-reduces the gradients. Data collection
+splits its batch of worlds the same way (shard_rows on the reset keys). With one device
 everything here is a no-op, and results match the single-device program up to floating-point
 reassociation of the gradient sum.
 """
@@ -38,6 +39,19 @@ def replicate(tree, mesh: Mesh | None):
     if mesh is None:
         return tree
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def shard_rows(tree, mesh: Mesh | None):
+    """Places every leaf with its first axis split over the mesh (outside jit): e.g. the reset
+    keys of a batch of worlds, so that the jitted, vmapped rollout runs a slice per device."""
+    if mesh is None:
+        return tree
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec(AXIS)))
+
+
+def resolve(mesh) -> Mesh | None:
+    """ "auto" -> data_mesh() over all local devices; a Mesh or None as given."""
+    return data_mesh() if isinstance(mesh, str) and mesh == "auto" else mesh
 
 
 def split_batch(tree, mesh: Mesh | None):

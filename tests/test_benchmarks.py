@@ -41,3 +41,35 @@ def test_peg_env_throughput_runs(tmp_path):
     assert [row["images"] for row in result["rows"]] == [False, True]
     for row in result["rows"]:
         assert row["control_steps_per_s"] > 0 and row["c_physics_steps_per_s"] > 0
+
+
+def test_run_all_appends_sections_and_draws_the_scaling_plot(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    results.write_text("# Benchmark results\n")
+    cmd = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "run_all.py"),
+        "--only",
+        "group_env_throughput",
+        "--out",
+        str(tmp_path),
+        "--results",
+        str(results),
+    ]
+    subprocess.run(cmd, check=True, cwd=ROOT, capture_output=True, timeout=300)
+    text = results.read_text()
+    assert text.startswith("# Benchmark results\n")  # appended, never rewritten
+    assert "#### group_env_throughput" in text and "env_steps_per_s" in text
+    assert "`python benchmarks/group_env_throughput.py --worlds 4 16" in text
+    assert (tmp_path / "scaling.png").stat().st_size > 0
+    (result,) = json.loads((tmp_path / "all.json").read_text())
+    assert [row["worlds"] for row in result["rows"]] == [4, 16]
+
+
+def test_run_all_reports_a_failed_script_instead_of_hiding_it():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import run_all
+
+    failed = {"benchmark": "x", "command": "python benchmarks/x.py", "failed": "exit 1: boom"}
+    section = run_all.markdown_section(failed, "jax 0")
+    assert "Did not finish: exit 1: boom" in section and "`python benchmarks/x.py`" in section

@@ -238,3 +238,41 @@ def test_validation_is_the_same_as_a_scan_and_as_a_loop(tiny_data):
     ]
     for key in results[0]:
         np.testing.assert_allclose(results[0][key], results[1][key], rtol=1e-5)
+
+
+def test_dihedral_augmentation_is_exact_for_the_centred_view(group_env):
+    """Each output is one of the 8 symmetries of its input, the label negated exactly when the
+    symmetry mirrors; and the renderer agrees: the scene mirrored about the view's centre line
+    (x -> -x, every angle a -> pi - a, so the heading error d -> -d) renders the mirrored image."""
+    from mvt_jax import augment
+
+    images = jnp.arange(8 * 4 * 4 * 1, dtype=jnp.float32).reshape(8, 4, 4, 1)
+    angles = jnp.linspace(-1.0, 1.0, 8)
+    out, labels = augment.dihedral(images, angles, jax.random.PRNGKey(0))
+    kinds = set()
+    for i in range(8):
+        turns = [jnp.rot90(images[i], k) for k in range(4)]
+        if any(bool(jnp.array_equal(out[i], t)) for t in turns):
+            assert labels[i] == angles[i]
+            kinds.add("turn")
+        else:
+            assert any(bool(jnp.array_equal(out[i], t[:, ::-1])) for t in turns)
+            assert labels[i] == -angles[i]
+            kinds.add("mirror")
+    assert kinds == {"turn", "mirror"}
+
+    world = jax.jit(group_env.reset)(jax.random.PRNGKey(4)).pipeline_state
+    data, talk = world.data, world.conversation
+    mirrored = world.replace(
+        data=data.replace(
+            qpos=data.qpos.at[0].multiply(-1.0).at[2].set(jnp.pi - data.qpos[2]),
+            mocap_pos=data.mocap_pos.at[:, 0].multiply(-1.0),
+        ),
+        conversation=talk.replace(
+            gaze=jnp.pi - talk.gaze, saliency_point=talk.saliency_point.at[0].multiply(-1.0)
+        ),
+    )
+    image, image_mirrored = group_env.render(world), group_env.render(mirrored)
+    np.testing.assert_allclose(image_mirrored, image[:, ::-1], atol=2e-3)
+    error = group_env.privileged_state(world)[0]
+    np.testing.assert_allclose(group_env.privileged_state(mirrored)[0], -error, atol=1e-5)

@@ -100,3 +100,11 @@ def test_distributed_env_errors_are_clear():
         initialize_from_env(
             {"JAX_COORDINATOR_ADDRESS": "x:1", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "2"}
         )
+
+
+def test_collection_split_over_two_devices_matches_one_device():
+    result = _on_two_devices("sharded_collection.py", timeout=300)
+    assert result["output_devices"] == [0, 1], "the rollout did not run a slice per device"
+    assert result["same_keys"] and result["same_runs"]
+    assert result["max_image_diff"] <= 1 and result["max_action_diff"] < 1e-5, result
+    assert "data.num_runs 3 does not split over 2 devices" in result["bad_split"]

@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from envs.group_orientation import GroupConfig, GroupOrientation
 from mvt_jax import config as config_lib
+from mvt_jax import sharding
 from mvt_jax.config import require
 
 
@@ -83,9 +84,16 @@ def cut_zero_actions(actions: np.ndarray, target: int, rng: jax.Array) -> np.nda
 
 
 def collect(
-    env_cfg: GroupConfig, data_cfg: GroupDataConfig, seed: int, progress: bool = False
+    env_cfg: GroupConfig,
+    data_cfg: GroupDataConfig,
+    seed: int,
+    progress: bool = False,
+    mesh="auto",
 ) -> tuple[dict[str, np.ndarray], dict[str, int]]:
     """Collects every dataset of data_cfg; returns (arrays, counts) on the host.
+
+    The runs are split over `mesh` ("auto": every local device; None: one device), so
+    data.num_runs must be a multiple of the device count.
 
     arrays: image [M, H, W, 3] uint8, action [M] (rad per step), privileged_state [M, 5],
     source [M] (index into heading_reset_probs), run [M], step [M].
@@ -93,6 +101,8 @@ def collect(
     """
     env_cfg.validate()
     data_cfg.validate()
+    mesh = sharding.resolve(mesh)
+    sharding.check_batch(data_cfg.num_runs, mesh, "data.num_runs")
     rollout = _rollout_fn(env_cfg, data_cfg.steps_per_run)
     root = jax.random.PRNGKey(seed)
     parts, counts = [], {}
@@ -102,7 +112,7 @@ def collect(
         bar.set_postfix_str(f"p={prob}, {data_cfg.num_runs} runs x {data_cfg.steps_per_run} steps")
         k_runs, k_cut = jax.random.split(jax.random.fold_in(root, index))
         keys = jax.random.split(k_runs, data_cfg.num_runs)
-        records = jax.device_get(rollout(keys, jnp.float32(prob)))
+        records = jax.device_get(rollout(sharding.shard_rows(keys, mesh), jnp.float32(prob)))
         flat = {k: v.reshape((-1,) + v.shape[2:]) for k, v in records.items()}
         runs, steps = np.meshgrid(
             np.arange(data_cfg.num_runs), np.arange(data_cfg.steps_per_run), indexing="ij"

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from envs.peg_insertion import PegInsertion, heuristic_action
 from mvt_jax import config as config_lib
+from mvt_jax import sharding
 from mvt_jax.config import require
 from mvt_jax.data import store
 
@@ -110,6 +111,7 @@ def collect(
     seed: int,
     progress: bool = True,
     shard_folder: str | Path | None = None,
+    mesh="auto",
 ) -> dict:
     """The dataset as host numpy arrays [N, ...] plus episode ids, split and unpaired partners.
 
@@ -123,6 +125,8 @@ def collect(
         raise ValueError("peg data needs images and flow labels: image_size > 0, flow_labels on")
     chunks = math.ceil(cfg.num_episodes / cfg.parallel_episodes)
     worlds = min(cfg.parallel_episodes, cfg.num_episodes)
+    mesh = sharding.resolve(mesh)
+    sharding.check_batch(worlds, mesh, "data.parallel_episodes (worlds per chunk)")
     collect_chunk = None
     settings = {
         "env": config_lib.to_dict(env.config),
@@ -143,7 +147,8 @@ def collect(
         if collect_chunk is None:  # compiled only when a chunk is missing
             collect_chunk = _collect_chunk(env, cfg, worlds)
         chunk_key = jax.random.fold_in(key, chunk)
-        arrays = jax.device_get(collect_chunk(jax.random.split(chunk_key, worlds)))
+        keys = sharding.shard_rows(jax.random.split(chunk_key, worlds), mesh)
+        arrays = jax.device_get(collect_chunk(keys))
         if path is not None:
             store.save(path, arrays, {**settings, "chunk": chunk})
         parts.append(arrays)

@@ -1,0 +1,215 @@
+"""Run every benchmark script, append their numbers to RESULTS.md and draw the scaling plot.
+
+  python benchmarks/run_all.py [--profile cpu|gpu] [--only NAME ...] [--out DIR] [--no-append]
+
+Each script runs in its own process (so one compile cache or OOM does not bleed into the next)
+with the profile's arguments and `--json`; a script that fails is reported with its exit status
+and the tail of its output, and the others still run. Then, unless --no-append, one section per
+script goes to the end of RESULTS.md: date, device, jax / mujoco versions, the exact command, a
+table of every row (compile and run times as the script reports them, apart). Finally
+`scaling.png` in --out: throughput (every `*_per_s` column) and peak accelerator memory against
+the number of worlds, log-log, one panel per script that sweeps worlds.
+
+The `cpu` profile is sized to finish in minutes on a laptop (it checks that everything runs, its
+speeds are not the project's figures); `gpu` is the sweep the goals are stated for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+# script -> arguments, per profile. Worlds sweep from 256 up on the GPU (issue 8).
+PROFILES = {
+    "cpu": {
+        "group_env_throughput.py": "--worlds 4 16 --steps 5 --reps 2 --image-size 32",
+        "render_throughput.py": "--worlds 2 8 --sizes 32 --frames 1 --reps 1 --opengl-frames 4",
+        "peg_env_throughput.py": "--worlds 2 4 --steps 1 --reps 1 --c-worlds 8 --opengl-frames 4",
+        "peg_heuristic_success.py": "--worlds 4 --steps 30",
+        "ppo_throughput.py": (
+            "--observations privileged --envs 8 --batch-size 8 --minibatches 2 --unroll 5 "
+            "--iterations 1 --eval-envs 2 --episode-length 10 --image-size 32"
+        ),
+    },
+    "gpu": {
+        "group_env_throughput.py": "--worlds 256 1024 4096 16384 65536 --steps 100 --reps 5",
+        "render_throughput.py": "--worlds 256 1024 4096 16384 --sizes 64 128",
+        "peg_env_throughput.py": "--worlds 256 1024 4096 16384 --shapes square",
+        "peg_heuristic_success.py": "--shapes square triangle hexagon round semicircle",
+        "ppo_throughput.py": "--envs 4096",
+    },
+}
+
+
+def run_script(script: str, args: str, out: Path, timeout: float) -> dict:
+    """Runs one script; returns its JSON (plus the command) or a failure record."""
+    json_path = out / f"{Path(script).stem}.json"
+    cmd = [sys.executable, str(HERE / script), *shlex.split(args), "--json", str(json_path)]
+    command = f"python benchmarks/{script} {args}"
+    print(f"[run_all] {command}", flush=True)
+    try:
+        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"benchmark": Path(script).stem, "command": command, "failed": f"timeout {timeout}s"}
+    (out / f"{Path(script).stem}.log").write_text(done.stdout + done.stderr)
+    if done.returncode != 0 or not json_path.exists():
+        tail = (done.stdout + done.stderr).strip().splitlines()[-5:]
+        return {
+            "benchmark": Path(script).stem,
+            "command": command,
+            "failed": f"exit {done.returncode}: " + " | ".join(tail),
+        }
+    result = json.loads(json_path.read_text())
+    result["command"] = command  # the reproducible form, not this process's absolute paths
+    return result
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3g}"
+    return str(value)
+
+
+def markdown_section(result: dict, versions: str) -> str:
+    """One RESULTS.md section for a script's result (or its failure)."""
+    date = datetime.date.today().isoformat()
+    title = f"### {date}, {result.get('device', 'device not reported')} ({versions})"
+    lines = [
+        f"#### {result['benchmark']} (benchmarks/run_all.py)",
+        "",
+        title,
+        "",
+        f"`{result['command']}`",
+        "",
+    ]
+    if "failed" in result:
+        return "\n".join(lines + [f"Did not finish: {result['failed']}", ""])
+    rows = result.get("rows", [])
+    columns = []
+    for row in rows:
+        columns += [k for k in row if k not in columns and not isinstance(row[k], dict | list)]
+    if rows:
+        lines.append("| " + " | ".join(columns) + " |")
+        lines.append("|" + "---|" * len(columns))
+        lines += ["| " + " | ".join(_cell(r.get(c)) for c in columns) + " |" for r in rows]
+    extra = {k: v for k, v in result.items() if k not in ("rows", "command", "benchmark")}
+    lines += ["", "Header: " + json.dumps(extra), ""]
+    return "\n".join(lines)
+
+
+def scaling_figure(results: list[dict], path: Path) -> Path | None:
+    """Log-log throughput and peak memory against worlds, one column per sweeping script."""
+    sweeps = [r for r in results if any("worlds" in row for row in r.get("rows", []))]
+    if not sweeps:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(sweeps), figsize=(4.2 * len(sweeps), 6.4), squeeze=False)
+    for col, result in enumerate(sweeps):
+        rows = [row for row in result["rows"] if "worlds" in row]
+        keys = sorted({k for row in rows for k in row if k.endswith("_per_s")})
+        groups = sorted(
+            {tuple((k, row[k]) for k in ("size", "shape", "images") if k in row) for row in rows}
+        )
+        for key in keys:
+            for group in groups:
+                sel = [r for r in rows if all(r.get(k) == v for k, v in group)]
+                pts = [(r["worlds"], r[key]) for r in sel if r.get(key)]
+                if len(pts) >= 1:
+                    label = key + "".join(f" {k}={v}" for k, v in group)
+                    axes[0][col].plot(*zip(*pts, strict=True), "o-", label=label)
+        mem = [
+            (r["worlds"], r["peak_memory_bytes"] / 2**30)
+            for r in rows
+            if r.get("peak_memory_bytes")
+        ]
+        if mem:
+            axes[1][col].plot(*zip(*mem, strict=True), "s-", color="k")
+        else:
+            axes[1][col].text(
+                0.5,
+                0.5,
+                "peak memory not reported\n(CPU backend)",
+                ha="center",
+                va="center",
+                transform=axes[1][col].transAxes,
+            )
+        axes[0][col].set_title(f"{result['benchmark']}\n{result.get('device', '')}", fontsize=8)
+        axes[0][col].legend(fontsize=5)
+        axes[1][col].set_xlabel("worlds")
+        axes[0][col].set_ylabel("per second")
+        axes[1][col].set_ylabel("peak accelerator memory (GiB)")
+        for ax in axes[:, col]:
+            ax.set_xscale("log")
+            if ax.has_data():
+                ax.set_yscale("log")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def versions() -> str:
+    """Installed versions of the packages the numbers depend on (a missing one says so)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    parts = []
+    for name in ("jax", "mujoco", "mujoco-mjx", "brax"):
+        try:
+            parts.append(f"{name} {version(name)}")
+        except PackageNotFoundError:
+            parts.append(f"{name} not installed")
+    return ", ".join(parts + [f"Python {sys.version.split()[0]}"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--profile", choices=list(PROFILES), default="cpu")
+    parser.add_argument("--only", nargs="+", help="script names (with or without .py)")
+    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "benchmarks")
+    parser.add_argument("--results", type=Path, default=HERE / "RESULTS.md")
+    parser.add_argument("--no-append", action="store_true", help="do not touch RESULTS.md")
+    parser.add_argument("--timeout", type=float, default=1800, help="seconds per script")
+    args = parser.parse_args(argv)
+    scripts = PROFILES[args.profile]
+    if args.only:
+        wanted = {n if n.endswith(".py") else n + ".py" for n in args.only}
+        unknown = wanted - set(scripts)
+        if unknown:
+            parser.error(f"unknown benchmarks {sorted(unknown)}; choose from {sorted(scripts)}")
+        scripts = {k: v for k, v in scripts.items() if k in wanted}
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = [run_script(s, a, args.out, args.timeout) for s, a in scripts.items()]
+    (args.out / "all.json").write_text(json.dumps(results, indent=2))
+    if not args.no_append:
+        text = "\n## Benchmark suite run\n\n" + "\n".join(
+            markdown_section(r, versions()) for r in results
+        )
+        with open(args.results, "a") as f:
+            f.write(text)
+        print(f"[run_all] appended {len(results)} sections to {args.results}")
+    figure = scaling_figure(results, args.out / "scaling.png")
+    if figure:
+        print(f"[run_all] wrote {figure}")
+    failed = [r["benchmark"] for r in results if "failed" in r]
+    for r in results:
+        print(f"[run_all] {r['benchmark']}: {'FAILED ' + r['failed'] if 'failed' in r else 'ok'}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
