@@ -147,7 +147,7 @@ def evaluate_peg_run(opts, cfg, representations: dict[str, Path], policies: dict
     """Insertion success of a peg run's PPO policies beside the heuristic and random actions,
     and a GIF of the most successful one from the env's own rendered frames."""
     eval_cfg = peg_pipeline.PegEvalConfig(episodes=opts.runs, steps=opts.steps)
-    rows = peg_pipeline.score_run(cfg, policies, eval_cfg)
+    rows = peg_pipeline.stage_evaluate(Path(opts.run_dir), cfg, policies, eval_cfg)
     print(
         peg_pipeline.markdown_tables(
             peg_pipeline.representation_rows(representations), rows, eval_cfg

@@ -52,8 +52,10 @@ PROFILES = {
 def run_script(script: str, args: str, out: Path, timeout: float) -> dict:
     """Runs one script; returns its JSON (plus the command) or a failure record."""
     json_path = out / f"{Path(script).stem}.json"
-    cmd = [sys.executable, str(HERE / script), *shlex.split(args), "--json", str(json_path)]
-    command = f"python benchmarks/{script} {args}"
+    path = HERE / script  # a name in benchmarks/ (an absolute path stays as it is)
+    cmd = [sys.executable, str(path), *shlex.split(args), "--json", str(json_path)]
+    shown = f"benchmarks/{script}" if path.parent == HERE else str(path)
+    command = f"python {shown} {args}"
     print(f"[run_all] {command}", flush=True)
     try:
         done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)

@@ -454,6 +454,31 @@ def score_run(cfg: PegTrainConfig, policies: dict[str, Path], eval_cfg=None) -> 
     return rows
 
 
+def stage_evaluate(
+    folder: Path, cfg: PegTrainConfig, policies: dict[str, Path], eval_cfg=None
+) -> list[dict]:
+    """score_run, reusing folder/eval.json when it scored the same policies with the same
+    settings; the run's own settings (cfg.eval) are saved there."""
+    eval_cfg = eval_cfg or cfg.eval
+    path = folder / "eval.json"
+    if path.exists():
+        saved = json.loads(path.read_text())
+        names = [r["policy"] for r in saved["rows"]]
+        if saved["eval"] == config_lib.to_dict(eval_cfg) and names == [
+            "heuristic",
+            "random",
+            *policies,
+        ]:
+            print(f"[eval] reusing {path}")
+            return saved["rows"]
+    rows = score_run(cfg, policies, eval_cfg)
+    if eval_cfg == cfg.eval:
+        path.write_text(json.dumps({"eval": config_lib.to_dict(eval_cfg), "rows": rows}, indent=2))
+        success = {f"eval/{r['policy']}/success": r["success_at_end"] for r in rows}
+        log_metrics(folder, {"stage": "eval", **success})
+    return rows
+
+
 def load_run(folder: Path) -> tuple[PegTrainConfig, dict[str, Path], dict[str, Path]]:
     """(config, finished representations, finished PPO policies) of a peg run folder."""
     folder = Path(folder)
@@ -537,17 +562,7 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
     policies = stage_ppo(folder, cfg, representations)
     if stop_after == "ppo":
         return folder
-    path = folder / "eval.json"
-    rows = json.loads(path.read_text())["rows"] if path.exists() else None
-    if rows is not None and [r["policy"] for r in rows] == ["heuristic", "random", *policies]:
-        print(f"[eval] reusing {path}")
-    else:
-        rows = score_run(cfg, policies)
-        path.write_text(json.dumps({"eval": config_lib.to_dict(cfg.eval), "rows": rows}, indent=2))
-        log_metrics(
-            folder,
-            {"stage": "eval", **{f"eval/{r['policy']}/success": r["success_at_end"] for r in rows}},
-        )
+    rows = stage_evaluate(folder, cfg, policies)
     tables = markdown_tables(rep_rows, rows, cfg.eval)
     print(tables)
     report = folder / "report.md"

@@ -43,26 +43,36 @@ def test_peg_env_throughput_runs(tmp_path):
         assert row["control_steps_per_s"] > 0 and row["c_physics_steps_per_s"] > 0
 
 
-def test_run_all_appends_sections_and_draws_the_scaling_plot(tmp_path):
+FAKE_BENCHMARK = """
+import argparse, json
+parser = argparse.ArgumentParser()
+parser.add_argument("--worlds", type=int, nargs="+")
+parser.add_argument("--json")
+args = parser.parse_args()
+rows = [{"worlds": w, "steps_per_s": 10.0 * w, "compile_s": 0.5} for w in args.worlds]
+head = {"benchmark": "fake", "device": "cpu: cpu x1"}
+open(args.json, "w").write(json.dumps({**head, "rows": rows}))
+"""
+
+
+def test_run_all_appends_sections_and_draws_the_scaling_plot(tmp_path, monkeypatch):
+    """The suite's plumbing on a stand-in script (each real script has its own test above)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import run_all
+
+    script = tmp_path / "fake.py"
+    script.write_text(FAKE_BENCHMARK)
+    monkeypatch.setitem(run_all.PROFILES, "cpu", {str(script): "--worlds 4 16"})
     results = tmp_path / "RESULTS.md"
     results.write_text("# Benchmark results\n")
-    cmd = [
-        sys.executable,
-        str(ROOT / "benchmarks" / "run_all.py"),
-        "--only",
-        "group_env_throughput",
-        "--out",
-        str(tmp_path),
-        "--results",
-        str(results),
-    ]
-    subprocess.run(cmd, check=True, cwd=ROOT, capture_output=True, timeout=300)
+    out = tmp_path / "out"
+    assert run_all.main(["--out", str(out), "--results", str(results)]) == 0
     text = results.read_text()
     assert text.startswith("# Benchmark results\n")  # appended, never rewritten
-    assert "#### group_env_throughput" in text and "env_steps_per_s" in text
-    assert "`python benchmarks/group_env_throughput.py --worlds 4 16" in text
-    assert (tmp_path / "scaling.png").stat().st_size > 0
-    (result,) = json.loads((tmp_path / "all.json").read_text())
+    assert "#### fake" in text and "| worlds | steps_per_s | compile_s |" in text
+    assert "| 16 | 160 | 0.5 |" in text and "cpu: cpu x1" in text
+    assert (out / "scaling.png").stat().st_size > 0
+    (result,) = json.loads((out / "all.json").read_text())
     assert [row["worlds"] for row in result["rows"]] == [4, 16]
 
 
