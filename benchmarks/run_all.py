@@ -31,6 +31,7 @@ ROOT = HERE.parent
 PROFILES = {
     "cpu": {
         "group_env_throughput.py": "--worlds 4 16 --steps 5 --reps 2 --image-size 32",
+        "group_compile_probe.py": "--worlds 4 --scan-steps 5 --image-size 32",
         "render_throughput.py": "--worlds 2 8 --sizes 32 --frames 1 --reps 1 --opengl-frames 4",
         "peg_env_throughput.py": "--worlds 2 4 --steps 1 --reps 1 --c-worlds 8 --opengl-frames 4",
         "peg_heuristic_success.py": "--worlds 4 --steps 30",
@@ -41,6 +42,7 @@ PROFILES = {
     },
     "gpu": {
         "group_env_throughput.py": "--worlds 256 1024 4096 16384 65536 --steps 100 --reps 5",
+        "group_compile_probe.py": "--worlds 1024",
         "render_throughput.py": "--worlds 256 1024 4096 16384 --sizes 64 128",
         "peg_env_throughput.py": "--worlds 256 1024 4096 16384 --shapes square",
         "peg_heuristic_success.py": "--shapes square triangle hexagon round semicircle",

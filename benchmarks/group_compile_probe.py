@@ -1,0 +1,87 @@
+"""Where does the group env's compile time go? Lowering and XLA compile timed apart, per piece.
+
+  python benchmarks/group_compile_probe.py [--worlds 1024] [--image-size 64] [--json PATH]
+
+Pieces, each jitted over vmapped worlds: `mjx.step` alone, the conversation's advance, the
+top-down render, one whole env step, and a 100-step lax.scan of env steps (what collection and
+the throughput benchmark compile). Run it with different XLA_FLAGS to compare. Written after the
+whole-scan compile exceeded 150 s on an H100 (7 s on a 2-core CPU; RESULTS.md, session 4).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+from timing import header, write_json
+
+from envs import conversation as conv
+from envs.group_orientation import GroupConfig, GroupOrientation
+
+
+def lower_and_compile(fn, *args) -> dict:
+    start = time.perf_counter()
+    lowered = jax.jit(fn).lower(*args)
+    lowered_at = time.perf_counter()
+    lowered.compile()
+    done = time.perf_counter()
+    return {
+        "lower_s": lowered_at - start,
+        "compile_s": done - lowered_at,
+        "hlo_chars": len(lowered.as_text()),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--worlds", type=int, default=1024)
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--scan-steps", type=int, default=100)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    cfg = GroupConfig(image_size=args.image_size)
+    env = GroupOrientation(cfg)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), args.worlds))
+    world = state.pipeline_state
+    actions = jnp.zeros((args.worlds, 1))
+    keys = jax.random.split(jax.random.PRNGKey(1), args.worlds)
+
+    def advance(keys, world):
+        people = world.data.mocap_pos[:, :, :2]
+        return jax.vmap(
+            lambda k, c, p: conv.advance(k, cfg.conversation, c, p, jnp.zeros(2), cfg.ospace_radius)
+        )(keys, world.conversation, people)
+
+    def rollout(state):
+        def body(state, _):
+            state = jax.vmap(env.step)(state, actions)
+            return state, jnp.sum(state.obs["pixels/rgb"])
+
+        return jax.lax.scan(body, state, None, length=args.scan_steps)[1]
+
+    pieces = {
+        "mjx_step": (jax.vmap(lambda d: mjx.step(env.mjx_model, d)), world.data),
+        "conversation_advance": (advance, keys, world),
+        "render": (jax.vmap(env.render), world),
+        "env_step": (jax.vmap(env.step), state, actions),
+        f"scan_{args.scan_steps}_env_steps": (rollout, state),
+    }
+    head = header("group_compile_probe", worlds=args.worlds, image_size=args.image_size)
+    print(json.dumps(head), flush=True)
+    rows = []
+    for name, (fn, *fn_args) in pieces.items():
+        row = {"piece": name, **lower_and_compile(fn, *fn_args)}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        write_json(args.json, head, rows)  # partial results survive a time limit
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
