@@ -276,3 +276,15 @@ def test_dihedral_augmentation_is_exact_for_the_centred_view(group_env):
     np.testing.assert_allclose(image_mirrored, image[:, ::-1], atol=2e-3)
     error = group_env.privileged_state(world)[0]
     np.testing.assert_allclose(group_env.privileged_state(mirrored)[0], -error, atol=1e-5)
+
+
+def test_the_log_variance_bias_starts_where_the_config_puts_it():
+    cfg = group_study.StudyConfig(vae=VAEConfig(log_var_bias_init=-6.0))
+    model = group_study.build_model("vae1", cfg, (32, 32))
+    params = group_study.init_params(model, (32, 32), seed=0)
+    bias = params["params"]["encoder"]["log_var"]["bias"]
+    np.testing.assert_array_equal(bias, np.full(cfg.vae.latent_dim, -6.0, np.float32))
+    default = group_study.init_params(
+        group_study.build_model("vae1", group_study.StudyConfig(), (32, 32)), (32, 32), seed=0
+    )
+    np.testing.assert_array_equal(default["params"]["encoder"]["log_var"]["bias"], 0.0)

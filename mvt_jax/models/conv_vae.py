@@ -34,6 +34,10 @@ class VAEConfig:
     # a 3x3 convolution to 4x the channels rearranged into a 2x2 block of pixels (sub-pixel):
     # same output shapes and receptive field, ordinary convolutions (see RESULTS.md for speed).
     upsampling: Literal["transpose", "subpixel"] = "transpose"
+    # Initial bias of the log-variance layer. 0 (Keras' default, the report's) starts z with unit
+    # noise, which drowns the action head's signal while the mean is still uninformative; a
+    # negative value starts nearly deterministic (the KL term then decides how much noise stays).
+    log_var_bias_init: float = 0.0
 
     def validate(self) -> None:
         self.conv.validate()
@@ -58,7 +62,8 @@ class Encoder(nn.Module):
         for i, width in enumerate(self.config.encoder_hidden):
             x = nn.relu(nn.Dense(width, name=f"hidden{i}")(x))
         z = self.config.latent_dim
-        return nn.Dense(z, name="mean")(x), nn.Dense(z, name="log_var")(x)
+        bias = nn.initializers.constant(self.config.log_var_bias_init)
+        return nn.Dense(z, name="mean")(x), nn.Dense(z, bias_init=bias, name="log_var")(x)
 
 
 class ImageDecoder(nn.Module):
