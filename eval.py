@@ -134,7 +134,8 @@ def evaluate_run(opts) -> int:
     trained = [r for r in rows if r["policy"] not in BUILTIN_POLICIES]
     best = max(trained, key=lambda r: r["median"])["policy"] if trained else "perfect"
     key = jax.random.PRNGKey(opts.seed)
-    frames = evaluate.rollout_frames(env, scored[best], key, opts.gif_steps)
+    policy = scored[best]
+    frames = evaluate.rollout_frames(env, lambda s, k: policy(s.obs, k), key, opts.gif_steps)
     gif = viz.save_gif(frames, Path(opts.run_dir) / "figures" / f"rollout-{best}.gif")
     print(f"[eval] wrote {gif}")
     if opts.json:
@@ -154,9 +155,9 @@ def evaluate_peg_run(opts, cfg, representations: dict[str, Path], policies: dict
         )
     )
     best = max(rows, key=lambda r: (r["policy"] in policies, r["success_at_end"]))["policy"]
-    env = peg_pipeline.eval_env(cfg, eval_cfg)
-    scored = peg_pipeline.run_policies(cfg, env, policies)
-    frames = peg_pipeline.rollout_frames(
+    env = peg_pipeline.acting_env(cfg, eval_cfg.steps)
+    scored = peg_pipeline.run_policies(cfg, env, Path(opts.run_dir), policies)
+    frames = evaluate.rollout_frames(
         env, scored[best], jax.random.PRNGKey(opts.seed), min(opts.gif_steps, opts.steps)
     )
     gif = viz.save_gif(frames, Path(opts.run_dir) / "figures" / f"rollout-{best}.gif")

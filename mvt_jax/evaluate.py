@@ -67,12 +67,17 @@ def cumulative_rewards(
     return np.asarray(_returns_fn(env, policy, steps)(jax.random.split(rng, runs)))
 
 
-def rollout_frames(env: Env, policy: Policy, rng: jax.Array, steps: int) -> np.ndarray:
-    """The env's own rendered frames [steps + 1, H, W, 3] of one run of `policy` (for a GIF)."""
+def rollout_frames(env: Env, act: Callable, rng: jax.Array, steps: int) -> np.ndarray:
+    """The env's own rendered frames [steps + 1, H, W, 3] of one run (for a GIF).
+
+    act(state, rng) -> action reads the whole State (a Policy on observations:
+    `lambda state, rng: policy(state.obs, rng)`), so scripted experts that read the env's
+    info (the peg heuristic) roll out too.
+    """
     k_reset, k_policy = jax.random.split(rng)
 
     def body(state, key):
-        state = env.step(state, policy(state.obs, key))
+        state = env.step(state, act(state, key))
         return state, state.obs["pixels/rgb"]
 
     @jax.jit

@@ -28,9 +28,11 @@ from mvt_jax import peg_representation as rep
 from mvt_jax import viz
 from mvt_jax.config import require
 from mvt_jax.data import peg as peg_data
+from mvt_jax.data.group import to_uint8
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation
-from mvt_jax.run_folder import log_metrics
+from mvt_jax.pretrain import to_float_images
+from mvt_jax.run_folder import log_metrics, train_ppo
 
 # The paper's ablations (Lee et al. Table II), as changes to the full model's config.
 ABLATIONS: dict[str, Callable] = {
@@ -70,9 +72,7 @@ class PegTrainConfig:
     )
     representations: tuple[str, ...] = ("full",)  # names of ABLATIONS to train
     policies: tuple[str, ...] = ("latent", "privileged")  # PEG_POLICIES; () skips PPO
-    ppo: ppo.PPOConfig = dataclasses.field(
-        default_factory=lambda: ppo.PPOConfig(episode_length=100, discounting=0.97)
-    )
+    ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: _peg_ppo())
     eval: PegEvalConfig = dataclasses.field(default_factory=PegEvalConfig)
 
     def validate(self) -> None:
@@ -100,6 +100,11 @@ class PegTrainConfig:
         if self.policies:
             self.ppo.validate()
         self.eval.validate()
+
+
+def _peg_ppo(**fields) -> ppo.PPOConfig:
+    """PPO for the peg task: 100-step episodes (the env's), a longer horizon than the group's."""
+    return ppo.PPOConfig(**{"episode_length": 100, "discounting": 0.97, **fields})
 
 
 def _preset(name: str, **fields) -> PegTrainConfig:
@@ -139,15 +144,13 @@ PRESETS = {
         "quick",
         data=peg_data.PegDataConfig(num_episodes=64, episode_length=50, parallel_episodes=32),
         representation=_representation(batch_size=32, epochs=5),
-        ppo=ppo.PPOConfig(
+        ppo=_peg_ppo(
             num_timesteps=20_000,
             num_envs=32,
-            episode_length=100,
             batch_size=32,
             num_minibatches=4,
             num_evals=3,
             num_eval_envs=16,
-            discounting=0.97,
         ),
         eval=PegEvalConfig(episodes=32, steps=100),
     ),
@@ -159,15 +162,13 @@ PRESETS = {
             model=rep.MultimodalConfig(image_size=128), batch_size=64, epochs=20
         ),
         representations=tuple(ABLATIONS),
-        ppo=ppo.PPOConfig(
+        ppo=_peg_ppo(
             num_timesteps=2_000_000,
             num_envs=2048,
-            episode_length=100,
             batch_size=512,
             num_minibatches=16,
             num_evals=10,
             num_eval_envs=256,
-            discounting=0.97,
         ),
         eval=PegEvalConfig(episodes=256, steps=100),
     ),
@@ -176,15 +177,13 @@ PRESETS = {
         data=peg_data.PegDataConfig(num_episodes=2048, episode_length=50, parallel_episodes=1024),
         representation=_representation(batch_size=256, epochs=20),
         representations=tuple(ABLATIONS),
-        ppo=ppo.PPOConfig(
+        ppo=_peg_ppo(
             num_timesteps=2_000_000,
             num_envs=4096,
-            episode_length=100,
             batch_size=512,
             num_minibatches=32,
             num_evals=10,
             num_eval_envs=256,
-            discounting=0.97,
         ),
         eval=PegEvalConfig(episodes=1024, steps=100),
     ),
@@ -294,7 +293,7 @@ def frozen_encoder(checkpoint: Path):
 
     def encode(obs):
         batch = {
-            "rgb": jnp.round(jnp.clip(obs["pixels/rgb"], 0.0, 1.0) * 255.0)[None] / 255.0,
+            "rgb": to_float_images(to_uint8(obs["pixels/rgb"]))[None],
             "depth": obs["pixels/depth"][None],
             "ft": obs["ft"][None],
             "proprio": obs["proprio"][None],
@@ -341,15 +340,8 @@ def stage_ppo(folder: Path, cfg: PegTrainConfig, representations: dict[str, Path
     for name in policy_names(cfg):
         kind = "privileged" if name == "ppo-privileged" else "latent"
         run_cfg = dataclasses.replace(cfg.ppo, observation=kind)
-        trained[name] = ppo.train(
-            policy_env(cfg, name, representations),
-            run_cfg,
-            folder / "ppo" / name,
-            seed=cfg.seed,
-            log=lambda r, name=name: log_metrics(folder, dict(r, stage="ppo", policy=name)),
-            desc=name,
-        )
-        viz.ppo_curve(folder / "ppo" / name / "progress.jsonl", folder / "figures" / f"{name}.png")
+        env = policy_env(cfg, name, representations)
+        trained[name] = train_ppo(folder, name, env, run_cfg, folder / "ppo" / name, cfg.seed)
     return trained
 
 
@@ -364,8 +356,9 @@ def success_rates(
     episodes of `steps` control steps each; every policy meets the same worlds (same keys).
 
     One compiled program for all policies: the env step is traced once and each world picks
-    its policy with lax.switch (every policy's action is computed for every world, which costs
-    less than compiling the peg env once per policy).
+    its policy with lax.switch. Under vmap every policy's action is computed for every world
+    (each latent policy's encoder included); the compile saved outweighed that at the smoke
+    preset's size on CPU (54 -> 37 s for 3 policies), not measured at GPU scale.
     """
     names = list(policies)
     branches = [policies[n] for n in names]
@@ -396,13 +389,17 @@ def success_rates(
     return rates
 
 
-def run_policies(cfg: PegTrainConfig, env: PegInsertion, policies: dict[str, Path]) -> dict:
+def run_policies(
+    cfg: PegTrainConfig, env: PegInsertion, folder: Path, policies: dict[str, Path]
+) -> dict:
+    """{name: StatePolicy}: the heuristic, random actions and every PPO policy of the run."""
+    representations = {r: representation_folder(folder, r) for r in cfg.representations}
     scored: dict[str, StatePolicy] = {
         "heuristic": lambda state, key: heuristic_action(env, state),
         "random": lambda state, key: random_action(key),
     }
     for name, policy_dir in policies.items():
-        wrapped = policy_env(cfg, name, _representations_of(policy_dir), env)
+        wrapped = policy_env(cfg, name, representations, env)
         act = ppo.load_policy(policy_dir)[0]
         scored[name] = lambda state, key, act=act, wrapped=wrapped: act(
             wrapped.observe(state.obs), key
@@ -410,40 +407,14 @@ def run_policies(cfg: PegTrainConfig, env: PegInsertion, policies: dict[str, Pat
     return scored
 
 
-def _representations_of(policy_dir: Path) -> dict[str, Path]:
-    """The representation folders of the run that holds a PPO policy folder."""
-    run = Path(policy_dir).resolve().parents[2]  # RUN/ppo/NAME/policy
-    return {p.name: p for p in (run / "representations").glob("*") if p.is_dir()}
-
-
-def eval_env(cfg: PegTrainConfig, eval_cfg: PegEvalConfig) -> PegInsertion:
-    return acting_env(cfg, eval_cfg.steps)
-
-
-def rollout_frames(env: PegInsertion, policy: StatePolicy, rng: jax.Array, steps: int):
-    """The env's own rendered RGB frames [steps + 1, H, W, 3] of one episode (for a GIF)."""
-    k_reset, k_act = jax.random.split(rng)
-
-    def body(state, key):
-        state = env.step(state, policy(state, key))
-        return state, state.obs["pixels/rgb"]
-
-    @jax.jit
-    def run(k_reset, k_act):
-        state = env.reset(k_reset)
-        frames = jax.lax.scan(body, state, jax.random.split(k_act, steps))[1]
-        return jnp.concatenate([state.obs["pixels/rgb"][None], frames])
-
-    return np.asarray(run(k_reset, k_act))
-
-
-def score_run(cfg: PegTrainConfig, policies: dict[str, Path], eval_cfg=None) -> list[dict]:
+def score_run(
+    cfg: PegTrainConfig, folder: Path, policies: dict[str, Path], eval_cfg=None
+) -> list[dict]:
     """Insertion success of the heuristic, random actions and every PPO policy, same worlds."""
     eval_cfg = eval_cfg or cfg.eval
-    env = eval_env(cfg, eval_cfg)
-    rates = success_rates(
-        env, run_policies(cfg, env, policies), eval_cfg.episodes, eval_cfg.steps, cfg.seed + 1
-    )
+    env = acting_env(cfg, eval_cfg.steps)
+    scored = run_policies(cfg, env, folder, policies)
+    rates = success_rates(env, scored, eval_cfg.episodes, eval_cfg.steps, cfg.seed + 1)
     rows = []
     for name, rate in rates.items():
         row = {"policy": name, **rate}
@@ -471,7 +442,7 @@ def stage_evaluate(
         ]:
             print(f"[eval] reusing {path}")
             return saved["rows"]
-    rows = score_run(cfg, policies, eval_cfg)
+    rows = score_run(cfg, folder, policies, eval_cfg)
     if eval_cfg == cfg.eval:
         path.write_text(json.dumps({"eval": config_lib.to_dict(eval_cfg), "rows": rows}, indent=2))
         success = {f"eval/{r['policy']}/success": r["success_at_end"] for r in rows}

@@ -28,7 +28,7 @@ from mvt_jax.data import store
 from mvt_jax.models.conv_vae import VAEConfig
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import OBSERVATIONS, PolicyObservation, frozen_encoder
-from mvt_jax.run_folder import log_metrics, open_run
+from mvt_jax.run_folder import log_metrics, open_run, train_ppo
 
 TASKS = ("group", "peg")
 
@@ -271,15 +271,7 @@ def stage_ppo(folder: Path, cfg: TrainConfig, checkpoints: dict[str, Path]) -> d
         name = f"ppo-{kind}"
         run_cfg = dataclasses.replace(cfg.ppo, observation=kind)
         env = policy_env(cfg, kind, checkpoints)
-        trained[name] = ppo.train(
-            env,
-            run_cfg,
-            folder / "ppo" / kind,
-            seed=cfg.seed,
-            log=lambda r, name=name: log_metrics(folder, dict(r, stage="ppo", policy=name)),
-            desc=name,
-        )
-        viz.ppo_curve(folder / "ppo" / kind / "progress.jsonl", folder / "figures" / f"{name}.png")
+        trained[name] = train_ppo(folder, name, env, run_cfg, folder / "ppo" / kind, cfg.seed)
     return trained
 
 

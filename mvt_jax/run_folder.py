@@ -59,3 +59,21 @@ def log_metrics(folder: Path, record: dict) -> None:
         if isinstance(value, int | float) and key not in ("step", "epoch", "phase_index"):
             writer.add_scalar(f"{prefix}/{key}", value, step)
     writer.flush()
+
+
+def train_ppo(folder: Path, name: str, env, cfg, out: Path, seed: int) -> Path:
+    """mvt_jax.policy.ppo.train of one policy of a run into `out`, its records logged to the run
+    as policy `name`, its reward curve drawn into figures/; returns the policy folder."""
+    from mvt_jax import viz
+    from mvt_jax.policy import ppo
+
+    policy = ppo.train(
+        env,
+        cfg,
+        out,
+        seed=seed,
+        log=lambda r: log_metrics(folder, dict(r, stage="ppo", policy=name)),
+        desc=name,
+    )
+    viz.ppo_curve(out / "progress.jsonl", folder / "figures" / f"{name}.png")
+    return policy

@@ -26,6 +26,7 @@ from mvt_jax import config as config_lib
 from mvt_jax import sharding
 from mvt_jax.config import require
 from mvt_jax.data import store
+from mvt_jax.data.group import to_uint8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +76,7 @@ def _collect_chunk(env: PegInsertion, cfg: PegDataConfig, worlds: int):
             nxt = env.step(state, action)
             labels = nxt.info["labels"]
             sample = {
-                "rgb": jnp.round(state.obs["pixels/rgb"] * 255).astype(jnp.uint8),
+                "rgb": to_uint8(state.obs["pixels/rgb"]),
                 "depth": state.obs["pixels/depth"],
                 "ft": state.obs["ft"],
                 "proprio": state.obs["proprio"],
