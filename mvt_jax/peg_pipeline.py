@@ -29,21 +29,44 @@ from mvt_jax import viz
 from mvt_jax.config import require
 from mvt_jax.data import peg as peg_data
 from mvt_jax.data.group import to_uint8
+from mvt_jax.models.multimodal import MODALITIES
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation
 from mvt_jax.pretrain import to_float_images
 from mvt_jax.run_folder import log_metrics, train_ppo
 
-# The paper's ablations (Lee et al. Table II), as changes to the full model's config.
+
+def _model_change(**fields) -> Callable:
+    return lambda r: dataclasses.replace(r, model=dataclasses.replace(r.model, **fields))
+
+
+def _without(*modalities: str) -> Callable:
+    return lambda r: _model_change(
+        modalities=tuple(m for m in r.model.modalities if m not in modalities)
+    )(r)
+
+
+# The paper's ablations (Lee et al. Table II and the journal version), as changes to the full
+# model's RepresentationConfig.
 ABLATIONS: dict[str, Callable] = {
-    "full": lambda m: m,
-    "no_haptics": lambda m: dataclasses.replace(
-        m, modalities=tuple(x for x in m.modalities if x != "ft")
+    "full": lambda r: r,
+    "no_haptics": _without("ft"),
+    "no_vision": _without("rgb", "depth"),
+    "deterministic": _model_change(fusion="deterministic"),
+    "no_pairing": lambda r: dataclasses.replace(
+        r, weights=dataclasses.replace(r.weights, paired=0.0, unpaired=0.0)
     ),
-    "no_vision": lambda m: dataclasses.replace(
-        m, modalities=tuple(x for x in m.modalities if x not in ("rgb", "depth"))
-    ),
-    "deterministic": lambda m: dataclasses.replace(m, fusion="deterministic"),
+    "reconstruction": _model_change(objective="reconstruction"),
+}
+# Simulated square-peg success the papers report for each (REFERENCE.md section A; the T-RO
+# figures come from a third-party summary and are unverified; no-vision: "mostly stuck").
+PAPER_SUCCESS = {
+    "full": "77% (ICRA), 78% (T-RO)",
+    "no_haptics": "<5% complete",
+    "no_vision": "mostly stuck",
+    "deterministic": "24% (T-RO)",
+    "no_pairing": "22% (T-RO)",
+    "reconstruction": "36% (T-RO)",
 }
 PEG_POLICIES = ("latent", "privileged")
 STAGES = ("collect", "pretrain", "ppo", "evaluate")
@@ -200,8 +223,7 @@ def make_config(preset: str, overrides) -> PegTrainConfig:
 
 def representation_config(cfg: PegTrainConfig, name: str) -> rep.RepresentationConfig:
     """The representation config of one ablation (seeded like the full model)."""
-    model = ABLATIONS[name](cfg.representation.model)
-    return dataclasses.replace(cfg.representation, model=model, seed=cfg.seed)
+    return dataclasses.replace(ABLATIONS[name](cfg.representation), seed=cfg.seed)
 
 
 # --- stages ---------------------------------------------------------------------------------
@@ -282,6 +304,7 @@ def representation_panels(history: list[dict]) -> dict[str, list[str]]:
         ],
         "flow EPE on moving px (val)": ["val/flow_epe", "val/flow_epe_zero_baseline"],
         "next-pose MSE (val)": ["val/ee_mse"],
+        "input reconstruction MSE (val)": [f"val/recon_{m}_mse" for m in MODALITIES],
     }
 
 
@@ -469,7 +492,14 @@ def load_run(folder: Path) -> tuple[PegTrainConfig, dict[str, Path], dict[str, P
 
 def representation_rows(representations: dict[str, Path]) -> list[dict]:
     """The best validation epoch's quality scores of each representation."""
-    keys = ("contact_auroc", "pairing_accuracy", "ee_mse", "flow_epe", "flow_epe_zero_baseline")
+    keys = (
+        "contact_auroc",
+        "pairing_accuracy",
+        "ee_mse",
+        "flow_epe",
+        "flow_epe_zero_baseline",
+        *(f"recon_{m}_mse" for m in MODALITIES),
+    )
     rows = []
     for name, path in representations.items():
         meta = json.loads((path / "model.json").read_text())
@@ -490,27 +520,30 @@ def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalCon
         "## Representations (held-out episodes, best validation epoch)",
         "",
         "| representation | epoch | contact AUROC | pairing acc. | next-pose MSE | flow EPE (px)"
-        " | zero-flow EPE | train s |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        " | zero-flow EPE | input MSE (reconstruction) | train s |",
+        "|---|---:|---:|---:|---:|---:|---:|---|---:|",
     ]
     for r in rep_rows:
+        recon = [f"{m} {r[f'recon_{m}_mse']:.4f}" for m in MODALITIES if r.get(f"recon_{m}_mse")]
         lines.append(
             f"| {r['representation']} | {r['best_epoch']} | {_fmt(r['contact_auroc'])} | "
             f"{_fmt(r['pairing_accuracy'])} | {_fmt(r['ee_mse'], 4)} | {_fmt(r['flow_epe'])} | "
-            f"{_fmt(r['flow_epe_zero_baseline'])} | {r['train_seconds']:.0f} |"
+            f"{_fmt(r['flow_epe_zero_baseline'])} | {', '.join(recon) or '-'} | "
+            f"{r['train_seconds']:.0f} |"
         )
     lines += [
         "",
         f"## Insertion success ({eval_cfg.episodes} episodes x {eval_cfg.steps} control steps)",
         "",
-        "| policy | inserted at the end | ever inserted | median first step |",
-        "|---|---:|---:|---:|",
+        "| policy | inserted at the end | ever inserted | median first step | paper (sim) |",
+        "|---|---:|---:|---:|---|",
     ]
     for r in rows:
         step = r["median_first_success_step"]
+        paper = PAPER_SUCCESS.get(r["policy"].removeprefix("ppo-latent-"), "-")
         lines.append(
             f"| {r['policy']} | {r['success_at_end']:.1%} | {r['ever_inserted']:.1%} | "
-            f"{'-' if step is None else f'{step:.0f}'} |"
+            f"{'-' if step is None else f'{step:.0f}'} | {paper} |"
         )
     return "\n".join(lines) + "\n"
 

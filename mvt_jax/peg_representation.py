@@ -37,6 +37,7 @@ from mvt_jax.models.multimodal import (
     MultimodalConfig,
     MultimodalModel,
     moving_mask,
+    reconstruction_targets,
     representation_loss,
 )
 from mvt_jax.pretrain import TrainState, make_epoch, padded_batches, shuffled_batches
@@ -85,12 +86,20 @@ def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
 def make_evaluate(model: MultimodalModel, loss_fn):
     """(params, data, index [B]) -> (batch loss, per-sample validation outputs), jitted; the
     outputs use the deterministic z (posterior mean)."""
+    modalities = model.config.modalities
 
     @jax.jit
     def evaluate(params, data, index):
         batch = _device_batch(data, index)
         loss = loss_fn(params, batch, jax.random.PRNGKey(0))[0]
         out = model.apply({"params": params}, batch)
+        if "recon" in out:  # the reconstruction baseline has none of the other heads
+            targets = reconstruction_targets(batch, modalities)
+            squared = {m: jnp.square(out["recon"][m] - targets[m]) for m in modalities}
+            return loss, {
+                f"recon_{m}_se": jnp.mean(se.reshape(se.shape[0], -1), axis=-1)
+                for m, se in squared.items()
+            }
         result = {
             "contact_logit": out["contact_logit"],
             "contact_label": batch["contact_next"],
@@ -118,21 +127,26 @@ def make_evaluate(model: MultimodalModel, loss_fn):
 
 
 def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: int) -> dict:
-    """One pass over the held-out samples: loss (mean over padded batches) and quality scores."""
+    """One pass over the held-out samples: loss (mean over padded batches) and quality scores
+    (the reconstruction baseline: each modality's input MSE instead)."""
     batches, mask = padded_batches(index, batch_size)
     losses, parts = zip(*(jax.device_get(evaluate(params, data, b)) for b in batches), strict=True)
     keep = mask.reshape(-1) > 0
     out = {k: np.concatenate([p[k] for p in parts])[keep] for k in parts[0]}
-    contact = out["contact_label"] > 0.5
-    metrics = {
-        "loss": float(np.mean(losses)),
-        "contact_accuracy": float(np.mean((out["contact_logit"] > 0) == contact)),
-        "contact_auroc": auroc(out["contact_logit"], out["contact_label"]),
-        "pairing_accuracy": float(
-            np.mean(np.concatenate([out["paired_logit"] > 0, out["unpaired_logit"] <= 0]))
-        ),
-        "ee_mse": float(np.mean(out["ee_se"])),
-    }
+    metrics = {"loss": float(np.mean(losses))}
+    metrics.update(
+        {f"{k.removesuffix('_se')}_mse": float(np.mean(v)) for k, v in out.items() if "recon" in k}
+    )
+    if "contact_logit" in out:
+        contact = out["contact_label"] > 0.5
+        metrics.update(
+            contact_accuracy=float(np.mean((out["contact_logit"] > 0) == contact)),
+            contact_auroc=auroc(out["contact_logit"], out["contact_label"]),
+            pairing_accuracy=float(
+                np.mean(np.concatenate([out["paired_logit"] > 0, out["unpaired_logit"] <= 0]))
+            ),
+            ee_mse=float(np.mean(out["ee_se"])),
+        )
     if "flow_pixels" in out:
         pixels = max(out["flow_pixels"].sum(), 1.0)
         metrics["flow_epe"] = float(out["flow_epe_sum"].sum() / pixels)

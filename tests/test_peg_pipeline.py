@@ -12,6 +12,7 @@ import pytest
 import eval as eval_cli
 import train as train_cli
 from envs.peg_insertion import PegInsertion
+from mvt_jax import config as config_lib
 from mvt_jax import peg_pipeline, pipeline
 from mvt_jax import peg_representation as rep
 from mvt_jax.data import peg as peg_data
@@ -137,3 +138,61 @@ def test_every_peg_preset_is_valid():
     for name in peg_pipeline.PRESETS:
         cfg = pipeline.make_config(name, ["task=peg"])
         assert cfg.preset == name and cfg.task == "peg"
+
+
+def test_the_ablations_change_only_what_they_name():
+    cfg = pipeline.make_config("cpu-smoke", ["task=peg"])
+    full = peg_pipeline.representation_config(cfg, "full")
+    expected = {
+        "no_haptics": {"model.modalities": ("rgb", "depth", "proprio")},
+        "no_vision": {"model.modalities": ("ft", "proprio")},
+        "deterministic": {"model.fusion": "deterministic"},
+        "no_pairing": {"weights.paired": 0.0, "weights.unpaired": 0.0},
+        "reconstruction": {"model.objective": "reconstruction"},
+    }
+    assert (
+        set(expected) | {"full"} == set(peg_pipeline.ABLATIONS) == set(peg_pipeline.PAPER_SUCCESS)
+    )
+    flat_full = config_lib.to_dict(full)
+    for name, changes in expected.items():
+        flat = config_lib.to_dict(peg_pipeline.representation_config(cfg, name))
+        differing = {
+            f"{group}.{key}"
+            for group in ("model", "weights")
+            for key in flat[group]
+            if flat[group][key] != flat_full[group][key]
+        }
+        assert differing == set(changes), name
+        for dotted, value in changes.items():
+            group, key = dotted.split(".")
+            assert flat[group][key] == (list(value) if isinstance(value, tuple) else value)
+
+
+def test_the_report_shows_reconstruction_errors_and_the_paper_beside_each_policy():
+    blank = dict.fromkeys(
+        ("contact_auroc", "pairing_accuracy", "ee_mse", "flow_epe", "flow_epe_zero_baseline")
+    )
+    rep_rows = [
+        {
+            "representation": "full",
+            "best_epoch": 3,
+            **blank,
+            "contact_auroc": 0.9,
+            "train_seconds": 10.0,
+        },
+        {
+            "representation": "reconstruction",
+            "best_epoch": 1,
+            **blank,
+            "recon_rgb_mse": 0.0123,
+            "recon_ft_mse": 0.5,
+            "train_seconds": 5.0,
+        },
+    ]
+    rate = {"success_at_end": 0.5, "ever_inserted": 0.75, "median_first_success_step": 12.0}
+    rows = [{"policy": p, **rate} for p in ("heuristic", "ppo-latent-reconstruction")]
+    text = peg_pipeline.markdown_tables(rep_rows, rows, peg_pipeline.PegEvalConfig())
+    assert "| full | 3 | 0.900 | - | - | - | - | - | 10 |" in text
+    assert "| reconstruction | 1 | - | - | - | - | - | rgb 0.0123, ft 0.5000 | 5 |" in text
+    assert "| heuristic | 50.0% | 75.0% | 12 | - |" in text
+    assert "| ppo-latent-reconstruction | 50.0% | 75.0% | 12 | 36% (T-RO) |" in text

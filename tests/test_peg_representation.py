@@ -133,6 +133,48 @@ def test_representation_learns_on_a_small_batch(peg_data):
     assert float(metrics["loss/ee"]) < 0.05
 
 
+def test_reconstruction_baseline_decodes_its_inputs_and_learns(peg_data):
+    """The paper's VAE baseline: z decodes RGB, depth, squashed F/T and proprio (only those of
+    its modalities), no self-supervised heads, and the input MSE falls on a fixed batch."""
+    from mvt_jax.models.multimodal import reconstruction_targets
+
+    cfg = MultimodalConfig(objective="reconstruction", modalities=("rgb", "ft", "proprio"))
+    model = MultimodalModel(cfg)
+    batch = jax.tree.map(jnp.asarray, batch_of(peg_data, peg_data["train_index"][:8]))
+    params = model.init(jax.random.PRNGKey(0), batch, jax.random.PRNGKey(1))["params"]
+    assert not {"flow", "contact", "pairing", "ee", "depth"} & set(params)
+    out = model.apply({"params": params}, batch, jax.random.PRNGKey(2))
+    targets = reconstruction_targets(batch, cfg.modalities)
+    assert set(out["recon"]) == {"rgb", "ft", "proprio"}
+    for m in cfg.modalities:
+        assert out["recon"][m].shape == batch[m].shape, m
+    assert float(jnp.min(out["recon"]["rgb"])) >= 0.0 and float(jnp.max(out["recon"]["rgb"])) <= 1
+    np.testing.assert_allclose(targets["ft"], np.tanh(batch["ft"]), rtol=1e-6)
+    loss_fn = representation_loss(model, LossWeights(kl=1e-3))
+    loss, metrics = loss_fn(params, batch, jax.random.PRNGKey(3))
+    assert set(metrics) == {"loss/recon_rgb", "loss/recon_ft", "loss/recon_proprio", "loss/kl"}
+    hand = sum(
+        float(jnp.mean(jnp.square(out_m - targets[m])))
+        for m, out_m in model.apply({"params": params}, batch, jax.random.PRNGKey(3))[
+            "recon"
+        ].items()
+    )
+    np.testing.assert_allclose(float(loss), hand + 1e-3 * float(metrics["loss/kl"]), rtol=1e-5)
+    opt = optax.adam(1e-3)
+
+    @jax.jit
+    def step(params, opt_state, key):
+        (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, key)
+        updates, opt_state = opt.update(grads, opt_state)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    opt_state, losses = opt.init(params), []
+    for i in range(30):
+        params, opt_state, loss = step(params, opt_state, jax.random.PRNGKey(i))
+        losses.append(float(loss))
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
+
+
 def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, tmp_path):
     from mvt_jax.peg_representation import RepresentationConfig, auroc, load_representation, train
 
@@ -209,3 +251,14 @@ def test_hdf5_loader_reads_the_original_layout_exactly(tmp_path):
         with h5py.File(tmp_path / "broken.h5", "w") as f:
             f.create_dataset("image", data=first["image"])
         load_episodes([tmp_path / "broken.h5", tmp_path / "episode_0.h5"], PegDataConfig())
+
+
+def test_training_the_reconstruction_baseline_scores_its_input_errors(peg_data, tmp_path):
+    from mvt_jax.peg_representation import RepresentationConfig, train
+
+    model = MultimodalConfig(objective="reconstruction", fusion="deterministic")
+    cfg = RepresentationConfig(model=model, batch_size=8, epochs=1, learning_rate=1e-3)
+    last = train(peg_data, cfg, tmp_path / "recon")[1][-1]
+    for m in ("rgb", "depth", "ft", "proprio"):
+        assert np.isfinite(last[f"val/recon_{m}_mse"]) and last[f"val/recon_{m}_mse"] > 0, m
+    assert "val/contact_auroc" not in last and "train/loss/kl" not in last

@@ -9,7 +9,10 @@ flow t -> t+1 and its mask at a quarter of the input size, upsampled to the inpu
 Layer sizes follow REFERENCE.md section A (the released code); LeakyReLU(0.1) throughout.
 
 Ablations are config fields: any modality off (its expert is left out of the product),
-`fusion="deterministic"` (concatenated features -> MLP -> z, no KL).
+`fusion="deterministic"` (concatenated features -> MLP -> z, no KL), and
+`objective="reconstruction"`, the paper's VAE baseline: the same encoders and fusion, but z is
+trained to decode its own inputs (RGB, depth, squashed F/T, proprio) instead of the
+self-supervised targets, so none of the flow, contact, pairing or next-pose heads exist.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from typing import Literal
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from mvt_jax.config import require
@@ -38,6 +42,7 @@ class MultimodalConfig:
     latent_dim: int = 128
     modalities: tuple[str, ...] = MODALITIES
     fusion: Literal["poe", "deterministic"] = "poe"
+    objective: Literal["self_supervised", "reconstruction"] = "self_supervised"
     action_dim: int = 4
     ft_window: int = 32
 
@@ -49,6 +54,10 @@ class MultimodalConfig:
         require(not unknown, f"unknown modalities {unknown}; choose from {MODALITIES}")
         require(len(self.modalities) >= 1, "model.modalities needs at least one modality")
         require(self.fusion in ("poe", "deterministic"), "model.fusion: poe|deterministic")
+        require(
+            self.objective in ("self_supervised", "reconstruction"),
+            "model.objective: self_supervised|reconstruction",
+        )
         require(self.ft_window == 32, "the F/T encoder's five stride-2 convs expect 32 readings")
 
 
@@ -133,15 +142,54 @@ class FlowDecoder(nn.Module):
         return out[..., :2], out[..., 2]
 
 
+class InputDecoder(nn.Module):
+    """z -> its modalities' inputs (the reconstruction baseline). Images: Dense to a 4x4 map,
+    stride-2 transposed convolutions up to the input size, RGB through a sigmoid (targets in
+    [0, 1]) and depth linear; F/T (squashed by tanh, as the encoder sees it) and proprio: MLPs.
+    No skip connections from the encoders, or the decoder could copy its input past z."""
+
+    image_size: int
+    modalities: tuple[str, ...]
+
+    @nn.compact
+    def __call__(self, z, batch):
+        out = {}
+        channels = 3 * ("rgb" in self.modalities) + ("depth" in self.modalities)
+        if channels:
+            x = nn.Dense(4 * 4 * 64, name="seed")(z).reshape(z.shape[0], 4, 4, 64)
+            level = 0
+            while x.shape[1] < self.image_size:
+                width = 64 if x.shape[1] < self.image_size // 4 else 32
+                x = _act(nn.ConvTranspose(width, (4, 4), strides=(2, 2), name=f"up{level}")(x))
+                level += 1
+            image = nn.Conv(channels, (3, 3), padding="SAME", name="predict")(x)
+            if "rgb" in self.modalities:
+                out["rgb"] = nn.sigmoid(image[..., :3])
+            if "depth" in self.modalities:
+                out["depth"] = image[..., -1:]
+        for name in ("ft", "proprio"):
+            if name in self.modalities:
+                shape = batch[name].shape[1:]
+                flat = MLP((256,), int(np.prod(shape)), name=f"{name}_decoder")(z)
+                out[name] = flat.reshape(z.shape[0], *shape)
+        return out
+
+
+def reconstruction_targets(batch, modalities: tuple[str, ...]) -> dict:
+    """What the reconstruction baseline decodes: its inputs, F/T squashed like the encoder's."""
+    return {m: jnp.tanh(batch[m]) if m == "ft" else batch[m] for m in modalities}
+
+
 class MultimodalModel(nn.Module):
     config: MultimodalConfig
 
     def setup(self):
         cfg = self.config
         two_z = 2 * cfg.latent_dim
-        if "rgb" in cfg.modalities:  # the flow decoder reads its skip maps: no RGB, no flow head
+        if "rgb" in cfg.modalities:
             self.rgb = ImageEncoder((16, 32, 64, 64, 128, 128), (7, 5, 5, 3, 3, 3), two_z)
-            self.flow = FlowDecoder(cfg.image_size)
+            if cfg.objective == "self_supervised":  # it reads the RGB skip maps: no RGB, no flow
+                self.flow = FlowDecoder(cfg.image_size)
         if "depth" in cfg.modalities:
             self.depth = ImageEncoder((32, 64, 64, 64, 128, 128), (3, 3, 4, 3, 3, 3), two_z)
         if "ft" in cfg.modalities:
@@ -150,6 +198,9 @@ class MultimodalModel(nn.Module):
             self.proprio = MLP((32, 64, 128), two_z)
         if cfg.fusion == "deterministic":
             self.fuse = MLP((256,), cfg.latent_dim)
+        if cfg.objective == "reconstruction":
+            self.decoder = InputDecoder(cfg.image_size, cfg.modalities)
+            return
         self.action = MLP((32, 32))
         self.joint = MLP((128, 128))
         self.pairing = nn.Dense(1)
@@ -181,6 +232,9 @@ class MultimodalModel(nn.Module):
         """Heads for a batch. rng None: z is the posterior mean (evaluation, frozen policy)."""
         k_paired, k_unpaired = (None, None) if rng is None else jax.random.split(rng)
         z, mean, variance, skips = self.encode(batch, k_paired)
+        if self.config.objective == "reconstruction":
+            decoded = self.decoder(z, batch)
+            return {"z": z, "mean": mean, "variance": variance, "recon": decoded}
         feature = self.joint(jnp.concatenate([z, self.action(batch["action"])], axis=-1))
         out = {
             "z": z,
@@ -209,6 +263,7 @@ class LossWeights:
     unpaired: float = 0.5
     ee: float = 1.0
     kl: float = 0.05
+    reconstruction: float = 1.0  # the reconstruction baseline's per-modality input MSE
 
 
 MOVING_FLOW = 0.01  # px: a visible pixel whose flow exceeds this counts as moving
@@ -220,6 +275,12 @@ def moving_mask(batch) -> jax.Array:
     return batch["flow_mask"] * (speed > MOVING_FLOW).astype(jnp.float32)
 
 
+def kl_divergence(mean, variance) -> jax.Array:
+    """KL(N(mean, variance) || N(0, I)), summed over z, averaged over the batch."""
+    kl = 0.5 * (variance + jnp.square(mean) - 1.0 - jnp.log(variance))
+    return jnp.mean(jnp.sum(kl, axis=-1))
+
+
 def _bce(logits, labels):
     return jnp.mean(optax.sigmoid_binary_cross_entropy(logits, labels))
 
@@ -229,12 +290,24 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
 
     batch: rgb [B, H, W, 3], depth [B, H, W, 1], ft [B, 32, 6], proprio [B, 8], action [B, 4],
     flow [B, H, W, 2], flow_mask [B, H, W] (visibility), contact_next [B], ee_next [B, 4], and
-    for pairing unpaired_ft / unpaired_proprio from moments whose tip is >= 6 cm away.
+    for pairing unpaired_ft / unpaired_proprio from moments whose tip is >= 6 cm away. With
+    `objective="reconstruction"` the terms are instead each modality's input MSE (+ KL).
     """
     cfg = model.config
 
     def loss(params, batch, rng):
         out = model.apply({"params": params}, batch, rng)
+        if cfg.objective == "reconstruction":
+            targets = reconstruction_targets(batch, cfg.modalities)
+            terms = {
+                f"recon_{m}": jnp.mean(jnp.square(out["recon"][m] - targets[m]))
+                for m in cfg.modalities
+            }
+            total = weights.reconstruction * sum(terms.values())
+            if cfg.fusion == "poe":
+                terms["kl"] = kl_divergence(out["mean"], out["variance"])
+                total = total + weights.kl * terms["kl"]
+            return total, {f"loss/{k}": v for k, v in terms.items()}
         terms = {
             "contact": _bce(out["contact_logit"], batch["contact_next"]),
             "paired": _bce(out["paired_logit"], jnp.ones_like(out["paired_logit"])),
@@ -248,9 +321,7 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
             terms["flow"] = jnp.sum(epe * visible) / jnp.maximum(jnp.sum(visible), 1.0)
             terms["flow_mask"] = _bce(out["flow_mask_logit"], moving_mask(batch))
         if cfg.fusion == "poe":
-            var = out["variance"]
-            kl = 0.5 * (var + jnp.square(out["mean"]) - 1.0 - jnp.log(var))
-            terms["kl"] = jnp.mean(jnp.sum(kl, axis=-1))
+            terms["kl"] = kl_divergence(out["mean"], out["variance"])
         total = sum(getattr(weights, name) * value for name, value in terms.items())
         metrics = {f"loss/{k}": v for k, v in terms.items()}
         probs = jax.nn.sigmoid(out["contact_logit"])
