@@ -2,8 +2,9 @@
 
   python benchmarks/peg_heuristic_success.py --shapes square hexagon --worlds 64 --steps 60
 
-One jitted lax.scan of `--steps` control steps over `--worlds` vmapped episodes per shape
-(images off; exact hole knowledge, optional `--aim-error` in metres). Reports the fraction of
+`--worlds` episodes of `--steps` control steps per shape, scored as the pipeline's evaluation
+scores every policy (peg_pipeline.success_rates: one jitted program, vmapped worlds; images off;
+exact hole knowledge, optional `--aim-error` in metres). Reports the fraction of
 episodes inserted at the last step, ever inserted, and the median first-success step.
 """
 
@@ -14,35 +15,18 @@ import json
 import sys
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 from timing import header, write_json
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
+from mvt_jax.peg_pipeline import success_rates
 
 
 def success(env: PegInsertion, worlds: int, steps: int, aim_error: float, seed: int) -> dict:
+    """The heuristic's rates, scored by the pipeline's own evaluation (success_rates)."""
     aim = jnp.array([aim_error, 0.0])
-
-    def run(key):
-        state = jax.vmap(env.reset)(jax.random.split(key, worlds))
-
-        def body(state, _):
-            action = jax.vmap(lambda s: heuristic_action(env, s, aim))(state)
-            state = jax.vmap(env.step)(state, action)
-            return state, state.metrics["success"]
-
-        return jax.lax.scan(body, state, None, length=steps)[1]
-
-    done = np.asarray(jax.jit(run)(jax.random.PRNGKey(seed))) > 0  # [steps, worlds]
-    ever = done.any(0)
-    first = np.argmax(done, 0)[ever] + 1
-    return {
-        "success_at_end": float(done[-1].mean()),
-        "ever_inserted": float(ever.mean()),
-        "median_first_success_step": float(np.median(first)) if ever.any() else None,
-    }
+    policy = {"heuristic": lambda state, key: heuristic_action(env, state, aim)}
+    return success_rates(env, policy, worlds, steps, seed)["heuristic"]
 
 
 def main(argv: list[str] | None = None) -> int:
