@@ -37,10 +37,13 @@ def test_sharded_pretraining_matches_one_device():
     assert "does not split over 2 devices" in result["bad_split"]
 
 
-def test_ppo_runs_and_learns_on_two_devices():
+def test_ppo_runs_and_learns_on_two_devices_on_state_and_on_a_latent():
     result = _on_two_devices("ppo_two_devices.py", timeout=600)
     rewards = result["rewards"]
     assert rewards[0] < -5.0 and rewards[-1] > -2.0, rewards  # as on one device
+    latent = result["latent_rewards"]  # the same task seen through a frozen encoder
+    assert result["latent_size"] == 3
+    assert latent[0] < -5.0 and latent[-1] > -2.0, latent
     assert "divisible by the 2 local devices" in result["bad_split"]
 
 

@@ -1,5 +1,7 @@
 """Run with XLA_FLAGS=--xla_force_host_platform_device_count=2 (tests/test_sharding.py does):
-brax PPO's multi-device path (num_envs split over local devices) through the compat shim."""
+brax PPO's multi-device path (num_envs split over local devices) through the compat shim, on
+the env's state and through the latent-observation wrapper (a frozen linear encoder whose
+constants every device's slice of worlds evaluates)."""
 
 from __future__ import annotations
 
@@ -10,26 +12,47 @@ import tempfile
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: the trivial task
 from target_env import TINY, TargetEnv  # noqa: E402
 
 from mvt_jax.policy import ppo  # noqa: E402
+from mvt_jax.policy.observation import PolicyObservation  # noqa: E402
+
+ENCODER = jnp.array([[2.0], [-1.0], [0.5]])  # z = W t: the target stays recoverable from z
+
+
+def frozen_linear_encoder(obs):
+    return ENCODER @ obs["state"]
 
 
 def main() -> None:
     assert jax.local_device_count() == 2, jax.devices()
     cfg = TINY
-    records = []
+    records, latent_records = [], []
+    latent_env = PolicyObservation(TargetEnv(), "latent", frozen_linear_encoder)
     with tempfile.TemporaryDirectory() as folder:
-        ppo.train(TargetEnv(), cfg, Path(folder), seed=0, log=records.append)
+        ppo.train(TargetEnv(), cfg, Path(folder) / "state", seed=0, log=records.append)
+        latent_cfg = dataclasses.replace(cfg, observation="latent")
+        ppo.train(latent_env, latent_cfg, Path(folder) / "latent", 0, log=latent_records.append)
     try:
         dataclasses.replace(cfg, num_envs=15).validate()
         bad_split = "no error"
     except ValueError as exc:
         bad_split = str(exc)
     rewards = [r["eval/episode_reward"] for r in records]
-    print(json.dumps({"rewards": rewards, "bad_split": bad_split}))
+    latent_rewards = [r["eval/episode_reward"] for r in latent_records]
+    print(
+        json.dumps(
+            {
+                "rewards": rewards,
+                "latent_rewards": latent_rewards,
+                "latent_size": latent_env.observation_size["state"][0],
+                "bad_split": bad_split,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":
