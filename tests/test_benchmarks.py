@@ -83,3 +83,19 @@ def test_run_all_reports_a_failed_script_instead_of_hiding_it():
     failed = {"benchmark": "x", "command": "python benchmarks/x.py", "failed": "exit 1: boom"}
     section = run_all.markdown_section(failed, "jax 0")
     assert "Did not finish: exit 1: boom" in section and "`python benchmarks/x.py`" in section
+
+
+def test_peg_pretrain_throughput_runs_and_its_peer_is_the_same_network(tmp_path):
+    result = _run(
+        "peg_pretrain_throughput.py",
+        *("--sizes", "64", "--batch", "2", "--steps", "1"),
+        tmp_path=tmp_path,
+    )
+    (row,) = result["rows"]
+    assert row["ours"]["samples_per_s"] > 0 and row["ours"]["compile_s"] > 0
+    peer = row["pytorch-eager"]
+    if "error" in peer:  # torch is not a test dependency
+        assert "PyTorch peer skipped" in peer["error"]
+    else:
+        assert peer["same_parameter_count"], (peer["parameters"], row["ours"]["parameters"])
+        assert peer["samples_per_s"] > 0
