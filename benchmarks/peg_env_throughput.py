@@ -11,8 +11,12 @@ live. Compile time (lower + compile) and run time (median of `--reps` calls) are
 
 Peers in the same run, on the same MJCF: C MuJoCo through `mujoco.rollout` on every CPU core
 (open-loop random controls, physics only), and MuJoCo's OpenGL renderer drawing the same camera's
-RGB and depth (one context, 2 passes per observation, no shadows or multisampling). A peer that
-cannot run says why.
+RGB and depth (one context, 2 passes per observation, no shadows or multisampling). And MuJoCo
+Playground's own MJX env stepping (JAX impl, state only, random actions, the same scan) at each
+number of worlds: `PandaPickCube` as the issue names it, which needs the Menagerie's Panda meshes
+(Playground clones them from GitHub on first use, so offline it says so), then the
+self-contained `--playground-standin` (a contact-rich dm_control-suite task shipped inside the
+package). A peer that cannot run says why.
 """
 
 from __future__ import annotations
@@ -60,6 +64,45 @@ def mjx_control_steps(env: PegInsertion, worlds: int, steps: int, reps: int) -> 
         "run_s": run_s,
         "control_steps_per_s": worlds * steps / run_s,
         "physics_steps_per_s": worlds * steps * env.config.substeps / run_s,
+    }
+
+
+def playground_env(name: str):
+    """(env, None) or (None, why not) for a MuJoCo Playground env on MJX's JAX implementation."""
+    try:
+        from mujoco_playground import registry
+
+        return registry.load(name, config_overrides={"impl": "jax"}), None
+    except BaseException as exc:  # noqa: BLE001 - a peer that cannot run says why
+        why = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+        if "git" in why:
+            why = f"Playground could not fetch the MuJoCo Menagerie (git clone, offline): {why}"
+        return None, why
+
+
+def playground_physics(env, worlds: int, steps: int, reps: int) -> dict:
+    """Control and physics steps/s of a Playground env, the scan mjx_control_steps runs."""
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), worlds))
+
+    def run(state, key):
+        def body(carry, key):
+            state, total = carry
+            action = jax.random.uniform(key, (worlds, env.action_size), minval=-1.0, maxval=1.0)
+            state = jax.vmap(env.step)(state, action)
+            return (state, total + jnp.sum(state.reward)), None
+
+        return jax.lax.scan(body, (state, jnp.zeros(())), jax.random.split(key, steps))[0]
+
+    try:
+        compiled, compile_s = compile_timed(run, state, jax.random.PRNGKey(1))
+        run_s = timed(compiled, state, jax.random.PRNGKey(1), reps=reps)
+    except Exception as exc:  # noqa: BLE001 - out of memory at the largest sizes: say so
+        return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
+    substeps = int(round(env.dt / env.sim_dt))
+    return {
+        "compile_s": compile_s,
+        "control_steps_per_s": worlds * steps / run_s,
+        "physics_steps_per_s": worlds * steps * substeps / run_s,
     }
 
 
@@ -122,12 +165,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--c-worlds", type=int, default=4096, help="batch for C MuJoCo")
     parser.add_argument("--opengl-frames", type=int, default=100)
+    parser.add_argument(
+        "--playground",
+        nargs="*",
+        default=["PandaPickCube", "FingerSpin"],
+        help="MuJoCo Playground envs measured as peers (none: skip)",
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
 
     head = header("peg_env_throughput", image_size=args.image_size, steps=args.steps)
     print(json.dumps(head), flush=True)
     rows = []
+    for name in args.playground:
+        env, why = playground_env(name)
+        for worlds in args.worlds:
+            row = {"playground": name, "worlds": worlds}
+            row.update(playground_physics(env, worlds, args.steps, args.reps) if env else {})
+            row.update({"error": why} if why else {}, peak_memory_bytes=peak_memory_bytes())
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            if why:
+                break  # the same reason at every size
     for shape in args.shapes:
         physics_env = PegInsertion(PegConfig(peg_shape=shape, image_size=0))
         image_env = PegInsertion(
