@@ -139,18 +139,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     head = header("peg_pretrain_throughput", batch=args.batch, steps=args.steps)
     print(json.dumps(head), flush=True)
-    peers = [("pytorch-eager", False)] + [("pytorch-compile", True)] * args.torch_compile
+    peers = [("pytorch_eager", False)] + [("pytorch_compile", True)] * args.torch_compile
     rows = []
     for size in args.sizes:
         ours = time_jax(size, args.batch, args.steps)
-        row = {"image_size": size, "ours": ours}
+        row = {"image_size": size, **{f"ours_{k}": v for k, v in ours.items()}}
         for name, compile_model in peers:
             result = time_torch(size, args.batch, args.steps, compile_model)
-            row[name] = result
+            row.update({f"{name}_{k}": v for k, v in result.items()})
             if "error" not in result:
-                same = result["parameters"] == ours["parameters"]
-                result["same_parameter_count"] = same
-                result["ours_speedup"] = ours["samples_per_s"] / result["samples_per_s"]
+                row[f"{name}_same_parameter_count"] = result["parameters"] == ours["parameters"]
+                row[f"ours_speedup_vs_{name}"] = ours["samples_per_s"] / result["samples_per_s"]
         rows.append(row)
         print(json.dumps(row), flush=True)
         write_json(args.json, head, rows)  # partial results survive a time limit

@@ -35,6 +35,7 @@ PROFILES = {
         "render_throughput.py": "--worlds 2 8 --sizes 32 --frames 1 --reps 1 --opengl-frames 4",
         "peg_env_throughput.py": "--worlds 2 4 --steps 1 --reps 1 --c-worlds 8 --opengl-frames 4",
         "peg_heuristic_success.py": "--worlds 4 --steps 30",
+        "peg_pretrain_throughput.py": "--sizes 64 --batch 4 --steps 2",
         "ppo_throughput.py": (
             "--observations privileged --envs 8 --batch-size 8 --minibatches 2 --unroll 5 "
             "--iterations 1 --eval-envs 2 --episode-length 10 --image-size 32"
@@ -46,9 +47,14 @@ PROFILES = {
         "render_throughput.py": "--worlds 256 1024 4096 16384 --sizes 64 128",
         "peg_env_throughput.py": "--worlds 256 1024 4096 16384 --shapes square",
         "peg_heuristic_success.py": "--shapes square triangle hexagon round semicircle",
+        "peg_pretrain_throughput.py": "--sizes 64 128 --batch 64 --steps 20 --torch-compile",
         "ppo_throughput.py": "--envs 4096",
     },
 }
+
+
+# Row fields that tell one curve of a sweep from another (Playground peer rows carry their env).
+GROUP_KEYS = ("size", "shape", "images", "playground")
 
 
 def run_script(script: str, args: str, out: Path, timeout: float) -> dict:
@@ -125,9 +131,7 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
     for col, result in enumerate(sweeps):
         rows = [row for row in result["rows"] if "worlds" in row]
         keys = sorted({k for row in rows for k in row if k.endswith("_per_s")})
-        groups = sorted(
-            {tuple((k, row[k]) for k in ("size", "shape", "images") if k in row) for row in rows}
-        )
+        groups = sorted({tuple((k, row[k]) for k in GROUP_KEYS if k in row) for row in rows})
         for key in keys:
             for group in groups:
                 sel = [r for r in rows if all(r.get(k) == v for k, v in group)]

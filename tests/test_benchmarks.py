@@ -98,10 +98,9 @@ def test_peg_pretrain_throughput_runs_and_its_peer_is_the_same_network(tmp_path)
         tmp_path=tmp_path,
     )
     (row,) = result["rows"]
-    assert row["ours"]["samples_per_s"] > 0 and row["ours"]["compile_s"] > 0
-    peer = row["pytorch-eager"]
-    if "error" in peer:  # torch is not a test dependency
-        assert "PyTorch peer skipped" in peer["error"]
+    assert row["ours_samples_per_s"] > 0 and row["ours_compile_s"] > 0
+    if "pytorch_eager_error" in row:  # torch is not a test dependency
+        assert "PyTorch peer skipped" in row["pytorch_eager_error"]
     else:
-        assert peer["same_parameter_count"], (peer["parameters"], row["ours"]["parameters"])
-        assert peer["samples_per_s"] > 0
+        assert row["pytorch_eager_same_parameter_count"], row
+        assert row["pytorch_eager_samples_per_s"] > 0 and row["ours_speedup_vs_pytorch_eager"] > 0
