@@ -2,7 +2,9 @@
 
   python benchmarks/group_compile_probe.py [--worlds 1024] [--image-size 64] [--json PATH]
 
-Pieces, each jitted over vmapped worlds: `mjx.step` alone, the conversation's advance, the
+Pieces, each jitted over vmapped worlds, after a trivial matmul that absorbs the process's
+one-time start-up (on an H200 the first compile of a process took 53-88 s, later ones 5-8 s):
+`mjx.step` alone, the conversation's advance, the
 top-down render, one whole env step, and a 100-step lax.scan of env steps (what collection and
 the throughput benchmark compile). Run it with different XLA_FLAGS to compare. Written after the
 whole-scan compile exceeded 150 s on an H100 (7 s on a 2-core CPU; RESULTS.md, session 4).
@@ -47,7 +49,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cfg = GroupConfig(image_size=args.image_size)
     env = GroupOrientation(cfg)
+    # A trivial program first: what the process pays once (backend start-up, the first kernel
+    # compiles) lands here instead of in the env's reset or the first real piece.
+    first = {
+        "piece": "trivial_matmul_first",
+        **lower_and_compile(lambda x: jnp.sum(x @ x), jnp.ones((128, 128))),
+    }
+    start = time.perf_counter()
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), args.worlds))
+    jax.block_until_ready(state)
+    reset = {"piece": "reset (compile and run)", "compile_s": time.perf_counter() - start}
     world = state.pipeline_state
     actions = jnp.zeros((args.worlds, 1))
     keys = jax.random.split(jax.random.PRNGKey(1), args.worlds)
@@ -74,7 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     head = header("group_compile_probe", worlds=args.worlds, image_size=args.image_size)
     print(json.dumps(head), flush=True)
-    rows = []
+    rows = [first, reset]
+    for row in rows:
+        print(json.dumps(row), flush=True)
     for name, (fn, *fn_args) in pieces.items():
         row = {"piece": name, **lower_and_compile(fn, *fn_args)}
         rows.append(row)
