@@ -78,11 +78,12 @@ def _preset(name: str, **fields) -> TrainConfig:
     return dataclasses.replace(TrainConfig(preset=name), **fields)
 
 
-# Named presets. The VAE trains slowly on a CPU (~1,100 samples/s at 32x32 on 2 cores with
-# sub-pixel upsampling, RESULTS.md), so the CPU presets use small images and one model; `paper`
-# and `gpu` are the report's full study (all four models, 150 epochs, 64x64) for an accelerator,
-# plus PPO.
-_SMALL_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
+# Named presets. The CPU presets train one model; `paper` and `gpu` are for an accelerator.
+# 32x32 images keep the smoke test fast, but the joint VAE never learns the speaker's direction
+# from them (every CPU run at 32x32 stayed at chance; at 64x64 the same settings reach 0.62-0.65
+# of perfect, RESULTS.md), so the `quick` default pays for 64x64 (~16 s per VAE epoch on 2 cores).
+_SMOKE_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
+_QUICK_ENV = GroupConfig(image_size=64, conversation=ConversationConfig(saliency_grid=16))
 # The group settings that learn (RESULTS.md): Adam 1e-3, a KL weight of 1e-4 (the report's 8
 # against a per-pixel image MSE collapses q(z|x) onto the prior, so z carries nothing) and the
 # periodic action loss (0.73 of perfect against MSE's 0.58 for the same CNN on CPU).
@@ -99,7 +100,7 @@ _GPU_PPO = ppo.PPOConfig(
 PRESETS = {
     "cpu-smoke": lambda: _preset(
         "cpu-smoke",
-        env=_SMALL_ENV,
+        env=_SMOKE_ENV,
         data=group_data.GroupDataConfig(num_runs=8, steps_per_run=16, zero_action_target=20),
         study=group_study.StudyConfig(
             models=("vae1", "cnn"), epochs=1, image_epochs=1, batch_size=16
@@ -123,7 +124,7 @@ PRESETS = {
     # upsampling trains the VAE ~2x faster than transposed convolutions on a CPU.
     "quick": lambda: _preset(
         "quick",
-        env=_SMALL_ENV,
+        env=_QUICK_ENV,
         data=group_data.GroupDataConfig(num_runs=50),
         study=group_study.StudyConfig(
             models=("vae1",), epochs=30, vae=VAEConfig(upsampling="subpixel"), **_LEARNING_STUDY
