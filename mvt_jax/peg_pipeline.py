@@ -140,7 +140,7 @@ def _representation(**fields) -> rep.RepresentationConfig:
 
 # The representation trains at ~125 samples/s at 64x64 on 2 CPU cores (RESULTS.md) and the env
 # renders ~300 RGB-D frames/s there, so the CPU presets are small; `gpu` is the scale
-# (>= 100k samples, every ablation, >= 1M PPO steps per policy) and `paper` the paper's 128 px.
+# (>= 100k samples, >= 1M PPO steps per policy) and `paper` the paper's 128 px, every ablation.
 PRESETS = {
     "cpu-smoke": lambda: _preset(
         "cpu-smoke",
@@ -195,11 +195,14 @@ PRESETS = {
         ),
         eval=PegEvalConfig(episodes=256, steps=100),
     ),
+    # The one-command GPU pipeline (>= 100k samples, the full representation, PPO on its
+    # latent and on privileged state, evaluation; goal < 15 min on one H100). Every ablation
+    # trains its own representation and PPO policy, ~6x the work: `paper`, or add them with
+    # --config.representations=full,no_haptics,no_vision,deterministic,no_pairing,reconstruction
     "gpu": lambda: _preset(
         "gpu",
         data=peg_data.PegDataConfig(num_episodes=2048, episode_length=50, parallel_episodes=1024),
         representation=_representation(batch_size=256, epochs=20),
-        representations=tuple(ABLATIONS),
         ppo=_peg_ppo(
             num_timesteps=2_000_000,
             num_envs=4096,
