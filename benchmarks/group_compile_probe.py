@@ -5,7 +5,8 @@
 Pieces, each jitted over vmapped worlds, after a trivial matmul that absorbs the process's
 one-time start-up (on an H200 the first compile of a process took 53-88 s, later ones 5-8 s):
 `mjx.step` alone, the conversation's advance, the
-top-down render, one whole env step, and a 100-step lax.scan of env steps (what collection and
+top-down render (as is, and with its layers kept apart by optimization barriers), one whole env
+step, and a 100-step lax.scan of env steps (what collection and
 the throughput benchmark compile). Run it with different XLA_FLAGS to compare. Written after the
 whole-scan compile exceeded 150 s on an H100 (7 s on a 2-core CPU; RESULTS.md, session 4).
 """
@@ -25,19 +26,41 @@ from timing import header, write_json
 
 from envs import conversation as conv
 from envs.group_orientation import GroupConfig, GroupOrientation
+from mvt_jax.render import raster2d
 
 
 def lower_and_compile(fn, *args) -> dict:
+    """Lowering and compile time, HLO size, and the run time of one warm call."""
     start = time.perf_counter()
     lowered = jax.jit(fn).lower(*args)
     lowered_at = time.perf_counter()
-    lowered.compile()
+    compiled = lowered.compile()
     done = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    run_start = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
     return {
         "lower_s": lowered_at - start,
         "compile_s": done - lowered_at,
+        "run_s": time.perf_counter() - run_start,
         "hlo_chars": len(lowered.as_text()),
     }
+
+
+def with_layer_barriers(render):
+    """render, with every composited layer behind a lax.optimization_barrier: XLA cannot fuse
+    across layers, so it compiles ~15 small kernels instead of a few large ones (an experiment on
+    the renderer's GPU compile time; the patch is active only while the function is traced)."""
+
+    def patched(world):
+        original = raster2d.over
+        raster2d.over = lambda *a: jax.lax.optimization_barrier(original(*a))
+        try:
+            return render(world)
+        finally:
+            raster2d.over = original
+
+    return patched
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         "mjx_step": (jax.vmap(lambda d: mjx.step(env.mjx_model, d)), world.data),
         "conversation_advance": (advance, keys, world),
         "render": (jax.vmap(env.render), world),
+        "render_layer_barriers": (jax.vmap(with_layer_barriers(env.render)), world),
         "env_step": (jax.vmap(env.step), state, actions),
         f"scan_{args.scan_steps}_env_steps": (rollout, state),
     }
