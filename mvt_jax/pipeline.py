@@ -129,7 +129,8 @@ PRESETS = {
         study=group_study.StudyConfig(
             models=("vae1",), epochs=30, vae=VAEConfig(upsampling="subpixel"), **_LEARNING_STUDY
         ),
-        ppo=ppo.PPOConfig(num_timesteps=200_000, num_evals=5),
+        # 600k steps: on the same latent PPO scored 0.30 of perfect after 200k, 0.51 after 600k.
+        ppo=ppo.PPOConfig(num_timesteps=600_000, num_evals=5),
     ),
     # Ma's study as the report ran it (all four models, 150 epochs, Adam 1e-4, KL weight 8,
     # ReLU image output) at 64x64, then PPO (4,096 envs) on the latent, privileged state, pixels.
