@@ -15,8 +15,8 @@ RGB and depth (one context, 2 passes per observation, no shadows or multisamplin
 Playground's own MJX env stepping (JAX impl, state only, random actions, the same scan) at each
 number of worlds: `PandaPickCube` as the issue names it, which needs the Menagerie's Panda meshes
 (Playground clones them from GitHub on first use, so offline it says so), then the
-self-contained `--playground-standin` (a contact-rich dm_control-suite task shipped inside the
-package). A peer that cannot run says why.
+self-contained FingerSpin (a dm_control-suite task with contacts, shipped inside the package);
+`--playground` names others. A peer that cannot run says why.
 """
 
 from __future__ import annotations
@@ -41,16 +41,20 @@ from timing import compile_timed, header, peak_memory_bytes, timed, write_json  
 from envs.peg_insertion import PegConfig, PegInsertion  # noqa: E402
 
 
-def mjx_control_steps(env: PegInsertion, worlds: int, steps: int, reps: int) -> dict:
+def random_action_steps(
+    env, action_size: int, substeps: int, worlds: int, steps: int, reps: int, observed
+) -> dict:
+    """Control and physics steps/s of `steps` random-action env steps over vmapped worlds in
+    one jitted lax.scan; observed(state) -> scalar is summed each step so what a policy would
+    read stays live. Compile and run time apart; an error (out of memory) is reported."""
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), worlds))
 
     def run(state, key):
         def body(carry, key):
             state, total = carry
-            action = jax.random.uniform(key, (worlds, 4), minval=-1.0, maxval=1.0)
+            action = jax.random.uniform(key, (worlds, action_size), minval=-1.0, maxval=1.0)
             state = jax.vmap(env.step)(state, action)
-            live = sum(jnp.sum(v) for v in state.obs.values())
-            return (state, total + live), None
+            return (state, total + observed(state)), None
 
         return jax.lax.scan(body, (state, jnp.zeros(())), jax.random.split(key, steps))[0]
 
@@ -63,8 +67,17 @@ def mjx_control_steps(env: PegInsertion, worlds: int, steps: int, reps: int) -> 
         "compile_s": compile_s,
         "run_s": run_s,
         "control_steps_per_s": worlds * steps / run_s,
-        "physics_steps_per_s": worlds * steps * env.config.substeps / run_s,
+        "physics_steps_per_s": worlds * steps * substeps / run_s,
     }
+
+
+def mjx_control_steps(env: PegInsertion, worlds: int, steps: int, reps: int) -> dict:
+    """Ours: every observation (images, F/T, proprio) kept live."""
+
+    def observed(state):
+        return sum(jnp.sum(v) for v in state.obs.values())
+
+    return random_action_steps(env, 4, env.config.substeps, worlds, steps, reps, observed)
 
 
 def playground_env(name: str):
@@ -81,29 +94,11 @@ def playground_env(name: str):
 
 
 def playground_physics(env, worlds: int, steps: int, reps: int) -> dict:
-    """Control and physics steps/s of a Playground env, the scan mjx_control_steps runs."""
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), worlds))
-
-    def run(state, key):
-        def body(carry, key):
-            state, total = carry
-            action = jax.random.uniform(key, (worlds, env.action_size), minval=-1.0, maxval=1.0)
-            state = jax.vmap(env.step)(state, action)
-            return (state, total + jnp.sum(state.reward)), None
-
-        return jax.lax.scan(body, (state, jnp.zeros(())), jax.random.split(key, steps))[0]
-
-    try:
-        compiled, compile_s = compile_timed(run, state, jax.random.PRNGKey(1))
-        run_s = timed(compiled, state, jax.random.PRNGKey(1), reps=reps)
-    except Exception as exc:  # noqa: BLE001 - out of memory at the largest sizes: say so
-        return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
+    """A Playground env stepped the same way (its reward kept live)."""
     substeps = int(round(env.dt / env.sim_dt))
-    return {
-        "compile_s": compile_s,
-        "control_steps_per_s": worlds * steps / run_s,
-        "physics_steps_per_s": worlds * steps * substeps / run_s,
-    }
+    return random_action_steps(
+        env, env.action_size, substeps, worlds, steps, reps, lambda state: jnp.sum(state.reward)
+    )
 
 
 def c_mujoco_physics(env: PegInsertion, worlds: int, steps: int) -> dict:

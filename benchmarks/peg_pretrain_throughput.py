@@ -5,12 +5,12 @@
 
 Both sides train the same network (the full model: RGB, depth, F/T, proprio, product of
 experts, all self-supervised heads; torch_multimodal.py is the peer, parameter counts checked
-equal) with the same loss and Adam on one fixed device-resident batch, so neither side's input
-pipeline is timed. Ours: one jitted train step (mvt_jax.models.multimodal.representation_loss +
-optax.adam), compile timed apart, then `--steps` steps dispatched back to back and waited on
-once. The peer: eager PyTorch (and `torch.compile` with `--torch-compile`), `--steps` steps
-after 3 warm-up steps, then one synchronize. samples/s = batch x steps / seconds. The PyTorch
-peer is skipped (with a reason in the row) when torch is not installed.
+equal) with the same loss and Adam on the same fixed device-resident batch, so neither side's
+input pipeline is timed. Ours: one jitted train step (representation_loss + optax.adam),
+compile timed apart, then `--steps` steps dispatched back to back and waited on once. The
+peer: eager PyTorch (and `torch.compile` with `--torch-compile`), `--steps` steps after 3
+warm-up steps, then one synchronize. samples/s = batch x steps / seconds. The PyTorch peer is
+skipped (with a reason in the row) when torch is not installed.
 """
 
 from __future__ import annotations
@@ -35,12 +35,12 @@ from mvt_jax.models.multimodal import (
 )
 
 
-def jax_batch(batch_size: int, size: int) -> dict:
-    """The dataset's shapes (NHWC images), on the default device."""
+def random_batch(batch_size: int, size: int) -> dict[str, np.ndarray]:
+    """One batch of the dataset's shapes (NHWC images), which both sides train on."""
     rng = np.random.default_rng(0)
 
     def rand(*shape):
-        return jnp.asarray(rng.random(shape, dtype=np.float32))
+        return rng.random(shape, dtype=np.float32)
 
     b, s = batch_size, size
     return {
@@ -50,8 +50,8 @@ def jax_batch(batch_size: int, size: int) -> dict:
         "proprio": rand(b, 8),
         "action": rand(b, 4) * 2 - 1,
         "flow": rand(b, s, s, 2) - 0.5,
-        "flow_mask": (rand(b, s, s) > 0.3).astype(jnp.float32),
-        "contact_next": (rand(b) > 0.5).astype(jnp.float32),
+        "flow_mask": (rand(b, s, s) > 0.3).astype(np.float32),
+        "contact_next": (rand(b) > 0.5).astype(np.float32),
         "ee_next": rand(b, 4),
         "unpaired_ft": rand(b, 32, 6) - 0.5,
         "unpaired_proprio": rand(b, 8),
@@ -60,7 +60,7 @@ def jax_batch(batch_size: int, size: int) -> dict:
 
 def time_jax(size: int, batch_size: int, steps: int) -> dict:
     model = MultimodalModel(MultimodalConfig(image_size=size))
-    batch = jax_batch(batch_size, size)
+    batch = jax.tree.map(jnp.asarray, random_batch(batch_size, size))
     key = jax.random.PRNGKey(0)
     params = model.init(key, batch, key)["params"]
     loss_fn = representation_loss(model, LossWeights())
@@ -103,7 +103,7 @@ def time_torch(size: int, batch_size: int, steps: int, compile_model: bool) -> d
     if compile_model:
         model = torch.compile(model)
     step = peer.make_step(model)
-    batch = peer.random_batch(batch_size, size, device)
+    batch = peer.to_torch(random_batch(batch_size, size), device)
 
     def sync():
         if device.type == "cuda":

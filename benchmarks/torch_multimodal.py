@@ -169,26 +169,14 @@ def make_step(model: MultimodalTorch, learning_rate: float = 1e-3):
     return step
 
 
-def random_batch(batch_size: int, image_size: int, device) -> dict:
-    """A batch of the dataset's shapes (NCHW images), as a PyTorch loader would hand it over."""
-    g = torch.Generator(device="cpu").manual_seed(0)
-
-    def rand(*shape):
-        return torch.rand(*shape, generator=g).to(device)
-
-    s, b = image_size, batch_size
+def to_torch(batch: dict, device) -> dict:
+    """A NHWC numpy batch as PyTorch tensors on `device`, images (rgb, depth, flow) NCHW."""
+    images = ("rgb", "depth", "flow")
     return {
-        "rgb": rand(b, 3, s, s),
-        "depth": rand(b, 1, s, s),
-        "ft": rand(b, 32, 6) - 0.5,
-        "proprio": rand(b, 8),
-        "action": rand(b, 4) * 2 - 1,
-        "flow": rand(b, 2, s, s) - 0.5,
-        "flow_mask": (rand(b, s, s) > 0.3).float(),
-        "contact_next": (rand(b) > 0.5).float(),
-        "ee_next": rand(b, 4),
-        "unpaired_ft": rand(b, 32, 6) - 0.5,
-        "unpaired_proprio": rand(b, 8),
+        k: torch.as_tensor(v).permute(0, 3, 1, 2).contiguous().to(device)
+        if k in images
+        else torch.as_tensor(v).to(device)
+        for k, v in batch.items()
     }
 
 

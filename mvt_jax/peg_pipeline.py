@@ -41,9 +41,11 @@ def _model_change(**fields) -> Callable:
 
 
 def _without(*modalities: str) -> Callable:
-    return lambda r: _model_change(
-        modalities=tuple(m for m in r.model.modalities if m not in modalities)
-    )(r)
+    def change(r):
+        kept = tuple(m for m in r.model.modalities if m not in modalities)
+        return dataclasses.replace(r, model=dataclasses.replace(r.model, modalities=kept))
+
+    return change
 
 
 # The paper's ablations (Lee et al. Table II and the journal version), as changes to the full
