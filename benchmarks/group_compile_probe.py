@@ -4,11 +4,11 @@
 
 Pieces, each jitted over vmapped worlds, after a trivial matmul that absorbs the process's
 one-time start-up (on an H200 the first compile of a process took 53-88 s, later ones 5-8 s):
-`mjx.step` alone, the conversation's advance, the
-top-down render (as is, and with its layers kept apart by optimization barriers), one whole env
-step, and a 100-step lax.scan of env steps (what collection and
-the throughput benchmark compile). Run it with different XLA_FLAGS to compare. Written after the
-whole-scan compile exceeded 150 s on an H100 (7 s on a 2-core CPU; RESULTS.md, session 4).
+`mjx.step` alone, the conversation's advance, the top-down render (as the env draws it, and
+composited by each raster2d.composite method), one whole env step, and a 100-step lax.scan of env
+steps (what collection and the throughput benchmark compile). Run it with different XLA_FLAGS to
+compare. Written after the whole-scan compile exceeded 150 s on an H100 (7 s on a 2-core CPU;
+RESULTS.md, session 4); the render was the slow piece (59 s, session 5).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from mujoco import mjx
 from timing import header, write_json
 
 from envs import conversation as conv
+from envs import group_view
 from envs.group_orientation import GroupConfig, GroupOrientation
 from mvt_jax.render import raster2d
 
@@ -47,20 +48,23 @@ def lower_and_compile(fn, *args) -> dict:
     }
 
 
-def with_layer_barriers(render):
-    """render, with every composited layer behind a lax.optimization_barrier: XLA cannot fuse
-    across layers, so it compiles ~15 small kernels instead of a few large ones (an experiment on
-    the renderer's GPU compile time; the patch is active only while the function is traced)."""
+def render_with(env: GroupOrientation, composite: str):
+    """env.render with the given raster2d.composite method (the same image, another program)."""
 
-    def patched(world):
-        original = raster2d.over
-        raster2d.over = lambda *a: jax.lax.optimization_barrier(original(*a))
-        try:
-            return render(world)
-        finally:
-            raster2d.over = original
+    def render(world):
+        data = world.data
+        return group_view.render_group(
+            env.config.image_size,
+            env.half_extent,
+            env.config.ospace_radius,
+            data.qpos[:2],
+            data.qpos[2],
+            data.mocap_pos[:, :2],
+            world.conversation,
+            composite=composite,
+        )
 
-    return patched
+    return render
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -103,7 +107,10 @@ def main(argv: list[str] | None = None) -> int:
         "mjx_step": (jax.vmap(lambda d: mjx.step(env.mjx_model, d)), world.data),
         "conversation_advance": (advance, keys, world),
         "render": (jax.vmap(env.render), world),
-        "render_layer_barriers": (jax.vmap(with_layer_barriers(env.render)), world),
+        **{
+            f"render_{method}": (jax.vmap(render_with(env, method)), world)
+            for method in raster2d.COMPOSITE_METHODS
+        },
         "env_step": (jax.vmap(env.step), state, actions),
         f"scan_{args.scan_steps}_env_steps": (rollout, state),
     }

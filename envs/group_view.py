@@ -55,37 +55,59 @@ def render_group(
     robot_heading: jax.Array,
     people_xy: jax.Array,
     conversation: ConversationState,
+    composite: str = "scan",
 ) -> jax.Array:
     """Top-down RGB image [size, size, 3] float32 in [0, 1] of one world.
 
     robot_xy [2] and people_xy [N, 2] in metres around the o-space centre (world origin);
-    robot_heading in rad. size and half_extent are static.
+    robot_heading in rad. size, half_extent and composite (raster2d.COMPOSITE_METHODS) are static.
+    """
+    colors, alphas = group_layers(
+        size, half_extent, ospace_radius, robot_xy, robot_heading, people_xy, conversation
+    )
+    return raster2d.composite(jnp.asarray(FLOOR), colors, alphas, composite)
+
+
+def group_layers(
+    size: int,
+    half_extent: float,
+    ospace_radius: float,
+    robot_xy: jax.Array,
+    robot_heading: jax.Array,
+    people_xy: jax.Array,
+    conversation: ConversationState,
+) -> tuple[jax.Array, jax.Array]:
+    """The view's layers back to front: colours [L, 3] and coverages [L, size, size], L = 7 + 2N.
+
+    Shapes of one kind are evaluated together along a layer axis (all discs at once, all wave arcs
+    at once), so the per-pixel code exists once per kind however many people there are: a chain
+    of per-layer code fused into one kernel compiled for about a minute on an H100.
     """
     p = raster2d.pixel_centers(size, half_extent)
     px = raster2d.pixel_size(size, half_extent)
+    num_people = people_xy.shape[0]
     cover = lambda sd: raster2d.coverage(sd, px)
-    image = jnp.broadcast_to(jnp.asarray(FLOOR, jnp.float32), (size, size, 3))
-    image = raster2d.over(image, OSPACE, cover(raster2d.sd_disc(p, jnp.zeros(2), ospace_radius)))
 
+    def discs(centers, radii):  # [K, 2], [K] -> coverage [K, size, size]
+        return cover(raster2d.sd_disc(p[None], centers[:, None, None], radii[:, None, None]))
+
+    ospace = discs(jnp.zeros((1, 2)), jnp.full((1,), ospace_radius))
     speaker_xy = people_xy[conversation.speaker]
     speaker_gaze = conversation.gaze[conversation.speaker]
-    for radius in WAVE_RADII:
-        arc = raster2d.sd_arc(p, speaker_xy, radius, WAVE_HALF_WIDTH, speaker_gaze, WAVE_HALF_ANGLE)
-        image = raster2d.over(image, WAVE, cover(arc) * conversation.show_wave)
-
-    num_people = people_xy.shape[0]
-    for i in range(num_people):
-        color = jnp.where(conversation.speaker == i, jnp.array(SPEAKER), jnp.array(ADDRESSEE))
-        image = raster2d.over(image, color, cover(raster2d.sd_disc(p, people_xy[i], PERSON_RADIUS)))
-        mark_xy = people_xy[i] + HEAD_MARK_OFFSET * raster2d.unit(conversation.gaze[i])
-        image = raster2d.over(
-            image, HEAD_MARK, cover(raster2d.sd_disc(p, mark_xy, HEAD_MARK_RADIUS))
-        )
-
+    wave_radii = jnp.asarray(WAVE_RADII)[:, None, None]
+    waves = raster2d.sd_arc(
+        p[None], speaker_xy, wave_radii, WAVE_HALF_WIDTH, speaker_gaze, WAVE_HALF_ANGLE
+    )
+    waves = cover(waves) * conversation.show_wave
+    # People and their head marks, interleaved (person i, then its mark) so marks lie on top.
+    marks_xy = people_xy + HEAD_MARK_OFFSET * raster2d.unit(conversation.gaze)
+    bodies_and_marks = discs(
+        jnp.stack([people_xy, marks_xy], axis=1).reshape(2 * num_people, 2),
+        jnp.tile(jnp.array([PERSON_RADIUS, HEAD_MARK_RADIUS]), num_people),
+    )
     forward = raster2d.unit(robot_heading)
     left = raster2d.unit(robot_heading + 0.5 * jnp.pi)
     body = raster2d.sd_box(p, robot_xy, jnp.array([ROBOT_HALF, ROBOT_HALF]), robot_heading)
-    image = raster2d.over(image, ROBOT_BODY, cover(body))
     head = jnp.stack(
         [
             robot_xy + ROBOT_HEAD_TIP * forward,
@@ -93,11 +115,31 @@ def render_group(
             robot_xy + ROBOT_HALF * forward - ROBOT_HEAD_HALF_BASE * left,
         ]
     )
-    image = raster2d.over(image, ROBOT_HEAD, cover(raster2d.sd_convex_polygon(p, head)))
+    head = raster2d.sd_convex_polygon(p, head)
+    dot = discs(conversation.saliency_point[None], jnp.full((1,), SALIENCY_DOT_RADIUS))
+    alphas = jnp.concatenate(
+        [
+            ospace,
+            waves,
+            bodies_and_marks,
+            cover(body)[None],
+            cover(head)[None],
+            dot * conversation.show_saliency,
+        ]
+    )
 
+    is_speaker = (jnp.arange(num_people) == conversation.speaker)[:, None]
+    person_colors = jnp.where(is_speaker, jnp.array(SPEAKER), jnp.array(ADDRESSEE))
+    mark_colors = jnp.broadcast_to(jnp.array(HEAD_MARK), (num_people, 3))
     dot_color = jnp.where(
         conversation.saliency_dark, jnp.array(SALIENCY_DARK), jnp.array(SALIENCY_YELLOW)
     )
-    dot = raster2d.sd_disc(p, conversation.saliency_point, SALIENCY_DOT_RADIUS)
-    image = raster2d.over(image, dot_color, cover(dot) * conversation.show_saliency)
-    return image
+    colors = jnp.concatenate(
+        [
+            jnp.array([OSPACE, WAVE, WAVE, WAVE]),
+            jnp.stack([person_colors, mark_colors], axis=1).reshape(2 * num_people, 3),
+            jnp.array([ROBOT_BODY, ROBOT_HEAD]),
+            dot_color[None],
+        ]
+    )
+    return colors, alphas

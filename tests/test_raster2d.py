@@ -67,3 +67,18 @@ def test_over_composites():
     canvas = jnp.ones((3, 3))  # three white pixels
     out = raster2d.over(canvas, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 0.5, 1.0]))
     np.testing.assert_allclose(out, [[1, 1, 1], [1, 0.5, 0.5], [1, 0, 0]], atol=1e-6)
+
+
+@pytest.mark.parametrize("method", raster2d.COMPOSITE_METHODS)
+def test_composite_methods_agree_with_hand_values(method):
+    # Two pixels, two layers: red at alpha 0.5 then blue at alpha (1, 0.5), over white.
+    colors = jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    alphas = jnp.array([[[0.5, 0.5]], [[1.0, 0.5]]])
+    out = raster2d.composite(jnp.ones(3), colors, alphas, method)
+    # Pixel 1: white*0.5 + red*0.5 = (1, .5, .5), then half blue over it.
+    np.testing.assert_allclose(out[0], [[0.0, 0.0, 1.0], [0.5, 0.25, 0.75]], atol=1e-6)
+
+
+def test_composite_rejects_unknown_method():
+    with pytest.raises(ValueError, match="method must be one of"):
+        raster2d.composite(jnp.ones(3), jnp.ones((1, 3)), jnp.ones((1, 2, 2)), "painter")

@@ -95,7 +95,7 @@ def sd_convex_polygon(p: jax.Array, vertices: jax.Array) -> jax.Array:
 def sd_arc(
     p: jax.Array,
     center: jax.Array,
-    radius: float,
+    radius: jax.Array | float,
     half_width: float,
     direction: jax.Array,
     half_angle: float,
@@ -120,3 +120,41 @@ def over(canvas: jax.Array, color: jax.Array, alpha: jax.Array) -> jax.Array:
     """Composites a flat colour [3] with per-pixel alpha [...] over canvas [..., 3]."""
     alpha = alpha[..., None]
     return canvas * (1.0 - alpha) + jnp.asarray(color, canvas.dtype) * alpha
+
+
+COMPOSITE_METHODS = ("unrolled", "scan", "product")
+
+
+def composite(
+    background: jax.Array, colors: jax.Array, alphas: jax.Array, method: str = "scan"
+) -> jax.Array:
+    """Layers colors [L, 3] with per-pixel alphas [L, H, W] composited back to front (layer 0
+    first) with `over` onto a flat background [3] -> [H, W, 3].
+
+    method (static) only changes what XLA is given to compile, never the image:
+      "unrolled": one `over` per layer in Python (XLA fuses the whole chain into one kernel);
+      "scan": a lax.scan over layers (one small loop body, whatever L is);
+      "product": the closed form sum_l c_l a_l prod_{k>l} (1 - a_k), vectorised over layers.
+    """
+    if method not in COMPOSITE_METHODS:
+        raise ValueError(f"method must be one of {COMPOSITE_METHODS}, got {method!r}")
+    canvas = jnp.broadcast_to(jnp.asarray(background, alphas.dtype), (*alphas.shape[1:], 3))
+    colors = jnp.asarray(colors, alphas.dtype)
+    if method == "unrolled":
+        for layer in range(alphas.shape[0]):
+            canvas = over(canvas, colors[layer], alphas[layer])
+        return canvas
+    if method == "scan":
+
+        def body(canvas, layer):
+            color, alpha = layer
+            return over(canvas, color, alpha), None
+
+        return jax.lax.scan(body, canvas, (colors, alphas))[0]
+    # What shows through above each layer: the product of (1 - alpha) of every later layer.
+    clear = 1.0 - alphas
+    above = jnp.cumprod(clear[::-1], axis=0)[::-1]  # above[l] = prod_{k>=l} (1 - a_k)
+    through = jnp.concatenate([above[1:], jnp.ones_like(above[:1])], axis=0)
+    weights = alphas * through  # [L, H, W]
+    shown = jnp.sum(weights[..., None] * colors[:, None, None, :], axis=0)  # no TF32 matmul
+    return canvas * above[0][..., None] + shown
