@@ -10,10 +10,10 @@ Image convention: row 0 is the top of the image (+y), column 0 the left (-x); th
 of side 2 * half_extent metres centred on the world origin.
 
 Per-pixel math is written on the x and y components (no reductions over the 2-vector or
-polygon-edge axes), so each layer is purely elementwise for XLA to fuse; the reduce-based form
-compiled for about a minute on an H100 (RESULTS.md, session 5), and small reductions inside the
-fused kernels are the suspect (the effect of this form on GPU compile time is not measured yet).
-On a 2-core CPU it renders the group view 2.8x faster than the reduce-based form.
+polygon-edge axes), so each shape is purely elementwise for XLA to fuse. A scene is best given as
+layers (`composite`): shapes of one kind evaluated together along a layer axis, then composited by
+one of three equivalent programs. A chain of per-layer code fused into one kernel compiled for
+about a minute on an H100 (RESULTS.md, session 5).
 """
 
 from __future__ import annotations
