@@ -47,6 +47,10 @@ class StudyConfig:
     image_weight: float = 1.0
     action_weight: float = 1.0
     l2: float = 5e-4
+    # Epochs over which the KL weight ramps up from 0 in every phase with a KL term. Without it
+    # the image phase of vae2 / vae3 kills the encoder (its ReLUs die and q(z|x) collapses onto
+    # the prior before the decoder reads z; RESULTS.md, session 6). 0: the report's constant.
+    kl_warmup_epochs: float = 0.0
     val_fraction: float = 0.1  # of the runs (whole episodes) held out for validation
     # "mse" is the report's; "wrapped" is 2 (1 - cos(prediction - target)), periodic in 2 pi, so
     # a speaker behind the robot (targets near +pi and -pi) is one target, not two that average
@@ -73,7 +77,7 @@ class StudyConfig:
             self.augment in augment.AUGMENTATIONS,
             f"study.augment must be one of {augment.AUGMENTATIONS}, got {self.augment!r}",
         )
-        for name in ("kl_weight", "image_weight", "action_weight", "l2"):
+        for name in ("kl_weight", "image_weight", "action_weight", "l2", "kl_warmup_epochs"):
             require(getattr(self, name) >= 0, f"study.{name} must be >= 0")
         self.vae.validate()
         self.cnn.validate()
@@ -129,13 +133,14 @@ def phases(name: str, cfg: StudyConfig) -> list[pretrain.Phase]:
     """The report's procedures as training phases."""
     action_only = {"action": cfg.action_weight}
     image_branch = {"kl": cfg.kl_weight, "image": cfg.image_weight}
+    warmup = {"kl": cfg.kl_warmup_epochs}
     if name == "cnn":
         return [pretrain.Phase("action", action_only, None, cfg.epochs, "action")]
     if name == "vae1":
         joint = dict(image_branch, **action_only)
-        return [pretrain.Phase("joint", joint, None, cfg.epochs, "action")]
+        return [pretrain.Phase("joint", joint, None, cfg.epochs, "action", warmup)]
     first = pretrain.Phase(
-        "image", image_branch, ("encoder", "image_decoder"), cfg.image_epochs, None
+        "image", image_branch, ("encoder", "image_decoder"), cfg.image_epochs, None, warmup
     )
     learners = ("action_decoder",) if name == "vae2" else ("encoder", "action_decoder")
     return [first, pretrain.Phase("action", action_only, learners, cfg.epochs, "action")]

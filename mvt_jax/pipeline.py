@@ -81,9 +81,10 @@ def _preset(name: str, **fields) -> TrainConfig:
 # Named presets. The CPU presets train one model; `paper` and `gpu` are for an accelerator.
 # 32x32 images keep the smoke test fast, but the joint VAE never learns the speaker's direction
 # from them (every CPU run at 32x32 stayed at chance; at 64x64 the same settings reach 0.62-0.65
-# of perfect, RESULTS.md), so the `quick` default pays for 64x64 (~16 s per VAE epoch on 2 cores).
+# of perfect, RESULTS.md), so the `quick` default pays for 64x64 (~9 s per VAE epoch on 2 cores).
 _SMOKE_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
 _QUICK_ENV = GroupConfig(image_size=64, conversation=ConversationConfig(saliency_grid=16))
+_QUICK_VAE = VAEConfig(upsampling="subpixel", decoder_channels=32, deconv_features=(32, 16))
 # The group settings that learn (RESULTS.md): Adam 1e-3, a KL weight of 1e-4 (the report's 8
 # against a per-pixel image MSE collapses q(z|x) onto the prior, so z carries nothing) and the
 # periodic action loss (0.73 of perfect against MSE's 0.58 for the same CNN on CPU).
@@ -120,17 +121,18 @@ PRESETS = {
         ),
         eval=evaluate.EvalConfig(runs=3, steps=50),
     ),
-    # The CPU default: the joint VAE (procedure 1), then PPO on its latent. Sub-pixel
-    # upsampling trains the VAE ~2x faster than transposed convolutions on a CPU.
+    # The CPU default (at most 10 minutes on 2 cores): the joint VAE (procedure 1), then PPO on
+    # its latent. Sub-pixel upsampling trains the VAE ~2x faster than transposed convolutions on
+    # a CPU, and a decoder of half the report's widths ~1.7x faster again (its latent fed PPO to
+    # 0.64 of perfect, against 0.51 for the full widths; RESULTS.md, session 6).
     "quick": lambda: _preset(
         "quick",
         env=_QUICK_ENV,
         data=group_data.GroupDataConfig(num_runs=50),
         study=group_study.StudyConfig(
-            models=("vae1",), epochs=30, vae=VAEConfig(upsampling="subpixel"), **_LEARNING_STUDY
+            models=("vae1",), epochs=30, vae=_QUICK_VAE, **_LEARNING_STUDY
         ),
-        # 600k steps: on the same latent PPO scored 0.30 of perfect after 200k, 0.51 after 600k.
-        ppo=ppo.PPOConfig(num_timesteps=600_000, num_evals=5),
+        ppo=ppo.PPOConfig(num_timesteps=400_000, num_evals=5),
     ),
     # Ma's study as the report ran it (all four models, 150 epochs, Adam 1e-4, KL weight 8,
     # ReLU image output) at 64x64, then PPO (4,096 envs) on the latent, privileged state, pixels.

@@ -42,6 +42,9 @@ class Phase(NamedTuple):
     trainable: tuple[str, ...] | None  # top-level parameter modules that learn; None: all
     epochs: int
     select_best: str | None  # validation term whose minimum picks the kept params; None: last
+    # term -> epochs over which its weight ramps linearly from 0 (e.g. a KL warm-up, so the
+    # encoder carries information before the prior pulls on it); terms left out start at full.
+    warmup_epochs: Mapping[str, float] = {}
 
 
 def to_float_images(images_u8: jax.Array) -> jax.Array:
@@ -67,13 +70,27 @@ def make_optimizer(params, learning_rate: float, trainable: tuple[str, ...] | No
     return optax.multi_transform(transforms, labels)
 
 
-def make_loss(terms_fn: TermsFn, weights: Mapping[str, float], l2: float, regulariser):
-    """loss(params, images, targets, rng) -> (scalar, metrics) for one phase."""
+def make_loss(
+    terms_fn: TermsFn,
+    weights: Mapping[str, float],
+    l2: float,
+    regulariser,
+    warmup_steps: Mapping[str, int] | None = None,
+):
+    """loss(params, images, targets, rng, step=None) -> (scalar, metrics) for one phase. A term
+    in warmup_steps weighs weight * min(1, step / its steps) (full weight when step is None)."""
+    warmup_steps = {k: v for k, v in (warmup_steps or {}).items() if v > 0}
 
-    def loss(params, images, targets, rng):
+    def weight(term, step):
+        if step is None or term not in warmup_steps:
+            return weights.get(term, 0.0)
+        ramp = jnp.minimum(1.0, step.astype(jnp.float32) / warmup_steps[term])
+        return weights.get(term, 0.0) * ramp
+
+    def loss(params, images, targets, rng, step=None):
         means = {k: jnp.mean(v) for k, v in terms_fn(params, images, targets, rng, True).items()}
         reg = regulariser(params)
-        total = sum(weights.get(k, 0.0) * v for k, v in means.items()) + l2 * reg
+        total = sum(weight(k, step) * v for k, v in means.items()) + l2 * reg
         metrics = {f"loss/{k}": v for k, v in means.items()}
         metrics.update({"loss/l2": reg, "loss/total": total})
         return total, metrics
@@ -95,7 +112,7 @@ def make_step(loss_fn, optimizer, mesh=None, augment=None):
             batch_images, batch_targets = augment(batch_images, batch_targets, aug_rng)
         batch_images, batch_targets = sharding.split_batch((batch_images, batch_targets), mesh)
         grads, metrics = jax.grad(loss_fn, has_aux=True)(
-            state.params, batch_images, batch_targets, step_rng
+            state.params, batch_images, batch_targets, step_rng, state.step
         )
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
@@ -233,10 +250,12 @@ def fit(
     validate = make_validate(terms_fn)
     history = []
     key = jax.random.PRNGKey(seed)
+    steps_per_epoch = len(train_index) // batch_size
     for phase_number, phase in enumerate(phases):
         optimizer = make_optimizer(params, learning_rate, phase.trainable)
+        warmup = {k: round(v * steps_per_epoch) for k, v in phase.warmup_epochs.items()}
         epoch_fn = make_epoch(
-            make_loss(terms_fn, phase.weights, l2, regulariser),
+            make_loss(terms_fn, phase.weights, l2, regulariser, warmup),
             optimizer,
             mesh=mesh,
             augment=augment,

@@ -155,6 +155,24 @@ def test_train_epoch_is_traced_once(tiny_data):
         assert np.isfinite(float(metrics["loss/total"])), scan
 
 
+def test_kl_warmup_ramps_the_weight_from_zero():
+    """A warmed-up term weighs weight * min(1, step / steps); the others weigh their value."""
+    terms = lambda params, images, targets, rng, train: {
+        "kl": jnp.full(4, 2.0),
+        "image": jnp.full(4, 3.0),
+    }
+    loss = pretrain.make_loss(
+        terms, {"kl": 0.5, "image": 1.0}, 0.0, lambda p: jnp.zeros(()), {"kl": 10}
+    )
+    total = lambda step: float(loss(None, None, None, None, step)[0])
+    assert total(jnp.int32(0)) == pytest.approx(3.0)  # KL off at the start
+    assert total(jnp.int32(5)) == pytest.approx(3.0 + 0.5 * 0.5 * 2.0)
+    assert total(jnp.int32(40)) == pytest.approx(4.0)  # full weight after the ramp
+    assert total(None) == pytest.approx(4.0)
+    warm = group_study.phases("vae2", dataclasses.replace(CFG, kl_warmup_epochs=2.5))[0]
+    assert warm.name == "image" and warm.warmup_epochs == {"kl": 2.5}
+
+
 def test_median_of_five_runs_is_the_third_best():
     rows = evaluate.score_table(
         {"perfect": np.array([10.0, 30.0, 20.0, 50.0, 40.0]), "cnn": np.array([1, 9, 3, 7, 5.0])}
