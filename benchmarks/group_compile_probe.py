@@ -14,6 +14,7 @@ RESULTS.md, session 4); the render was the slow piece (59 s, session 5).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -25,7 +26,6 @@ from mujoco import mjx
 from timing import header, write_json
 
 from envs import conversation as conv
-from envs import group_view
 from envs.group_orientation import GroupConfig, GroupOrientation
 from mvt_jax.render import raster2d
 
@@ -48,23 +48,9 @@ def lower_and_compile(fn, *args) -> dict:
     }
 
 
-def render_with(env: GroupOrientation, composite: str):
-    """env.render with the given raster2d.composite method (the same image, another program)."""
-
-    def render(world):
-        data = world.data
-        return group_view.render_group(
-            env.config.image_size,
-            env.half_extent,
-            env.config.ospace_radius,
-            data.qpos[:2],
-            data.qpos[2],
-            data.mocap_pos[:, :2],
-            world.conversation,
-            composite=composite,
-        )
-
-    return render
+def env_with(cfg: GroupConfig, composite: str) -> GroupOrientation:
+    """The env whose render composites by `composite` (the same image, another program)."""
+    return GroupOrientation(dataclasses.replace(cfg, render_composite=composite))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         "conversation_advance": (advance, keys, world),
         "render": (jax.vmap(env.render), world),
         **{
-            f"render_{method}": (jax.vmap(render_with(env, method)), world)
+            f"render_{method}": (jax.vmap(env_with(cfg, method).render), world)
             for method in raster2d.COMPOSITE_METHODS
         },
         "env_step": (jax.vmap(env.step), state, actions),

@@ -28,6 +28,7 @@ from mujoco import mjx
 from envs import conversation as conv
 from envs import group_view
 from mvt_jax.config import require
+from mvt_jax.render import raster2d
 
 # Layout of obs['privileged_state'] (all rad).
 PRIVILEGED_FIELDS = ("heading_error", "heading", "speaker_bearing", "sin_error", "cos_error")
@@ -61,6 +62,9 @@ class GroupConfig:
     # Probability per step of re-randomising the robot's heading (data collection: 0.3 / 0.5).
     heading_reset_prob: float = 0.0
     image_size: int = 64
+    # How the view's layers are composited (raster2d.COMPOSITE_METHODS): the same image from
+    # differently shaped programs, for the GPU compile time (benchmarks/group_compile_probe.py).
+    render_composite: str = "scan"
     conversation: conv.ConversationConfig = dataclasses.field(
         default_factory=conv.ConversationConfig
     )
@@ -89,6 +93,11 @@ class GroupConfig:
         require(
             self.image_size >= 16,
             f"env.image_size must be >= 16 pixels, got {self.image_size}",
+        )
+        require(
+            self.render_composite in raster2d.COMPOSITE_METHODS,
+            f"env.render_composite must be one of {raster2d.COMPOSITE_METHODS}, "
+            f"got {self.render_composite!r}",
         )
         self.conversation.validate()
 
@@ -293,6 +302,7 @@ class GroupOrientation(Env):
             data.qpos[2],
             data.mocap_pos[:, :2],
             world.conversation,
+            self.config.render_composite,
         )
 
     def _observe(self, world: GroupWorld) -> dict[str, jax.Array]:

@@ -61,27 +61,11 @@ def render_group(
 
     robot_xy [2] and people_xy [N, 2] in metres around the o-space centre (world origin);
     robot_heading in rad. size, half_extent and composite (raster2d.COMPOSITE_METHODS) are static.
-    """
-    colors, alphas = group_layers(
-        size, half_extent, ospace_radius, robot_xy, robot_heading, people_xy, conversation
-    )
-    return raster2d.composite(jnp.asarray(FLOOR), colors, alphas, composite)
 
-
-def group_layers(
-    size: int,
-    half_extent: float,
-    ospace_radius: float,
-    robot_xy: jax.Array,
-    robot_heading: jax.Array,
-    people_xy: jax.Array,
-    conversation: ConversationState,
-) -> tuple[jax.Array, jax.Array]:
-    """The view's layers back to front: colours [L, 3] and coverages [L, size, size], L = 7 + 2N.
-
-    Shapes of one kind are evaluated together along a layer axis (all discs at once, all wave arcs
-    at once), so the per-pixel code exists once per kind however many people there are: a chain
-    of per-layer code fused into one kernel compiled for about a minute on an H100.
+    The view is 7 + 2N layers, back to front. Shapes of one kind are evaluated together along a
+    layer axis (all discs at once, all wave arcs at once), so the per-pixel code exists once per
+    kind however many people there are: a chain of per-layer code fused into one kernel compiled
+    for about a minute on an H100 (RESULTS.md, session 5).
     """
     p = raster2d.pixel_centers(size, half_extent)
     px = raster2d.pixel_size(size, half_extent)
@@ -142,4 +126,4 @@ def group_layers(
             dot_color[None],
         ]
     )
-    return colors, alphas
+    return raster2d.composite(jnp.asarray(FLOOR), colors, alphas, composite)

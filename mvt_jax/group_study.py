@@ -49,7 +49,8 @@ class StudyConfig:
     l2: float = 5e-4
     # Epochs over which the KL weight ramps up from 0 in every phase with a KL term. Without it
     # the image phase of vae2 / vae3 kills the encoder (its ReLUs die and q(z|x) collapses onto
-    # the prior before the decoder reads z; RESULTS.md, session 6). 0: the report's constant.
+    # the prior); 5 epochs kept that latent alive, though it still did not carry the speaker
+    # (RESULTS.md, session 6). 0: the report's constant weight.
     kl_warmup_epochs: float = 0.0
     val_fraction: float = 0.1  # of the runs (whole episodes) held out for validation
     # "mse" is the report's; "wrapped" is 2 (1 - cos(prediction - target)), periodic in 2 pi, so

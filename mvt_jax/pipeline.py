@@ -123,8 +123,8 @@ PRESETS = {
     ),
     # The CPU default (at most 10 minutes on 2 cores): the joint VAE (procedure 1), then PPO on
     # its latent. Sub-pixel upsampling trains the VAE ~2x faster than transposed convolutions on
-    # a CPU, and a decoder of half the report's widths ~1.7x faster again (its latent fed PPO to
-    # 0.64 of perfect, against 0.51 for the full widths; RESULTS.md, session 6).
+    # a CPU, and a decoder of half the report's widths ~1.7x faster again; PPO gets 400k steps
+    # (8 min 20 s in all; PPO on the latent 0.57 of perfect; RESULTS.md, session 6).
     "quick": lambda: _preset(
         "quick",
         env=_QUICK_ENV,

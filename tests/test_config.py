@@ -57,6 +57,8 @@ def test_json_round_trip():
         ("env.num_people=0", "num_people"),
         ("env.ospace_radius=-1", "ospace_radius"),
         ("env.image_size=0", "image_size"),
+        ("env.render_composite=painter", "render_composite must be one of"),
+        ("study.kl_warmup_epochs=-1", "kl_warmup_epochs"),
         ("env.conversation.talk_mean=0.5", "talk_mean"),
         ("data.num_runs=0", "num_runs"),
         ("task=walk", "task must be one of"),
