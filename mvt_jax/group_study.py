@@ -47,11 +47,18 @@ class StudyConfig:
     image_weight: float = 1.0
     action_weight: float = 1.0
     l2: float = 5e-4
+    # The L2 weight in the image phase of vae2 / vae3; None: `l2`, the report's. Against the
+    # per-pixel image MSE (~0.03) the report's L2 (5e-4 x ~88) wins and the convolutions decay
+    # to nothing before the action phase needs them (RESULTS.md, session 6).
+    image_l2: float | None = None
     # Epochs over which the KL weight ramps up from 0 in every phase with a KL term. Without it
     # the image phase of vae2 / vae3 kills the encoder (its ReLUs die and q(z|x) collapses onto
     # the prior); 5 epochs kept that latent alive, though it still did not carry the speaker
     # (RESULTS.md, session 6). 0: the report's constant weight.
     kl_warmup_epochs: float = 0.0
+    # Free bits: the KL of each latent dimension below this many nats (per sample) is not
+    # penalised (losses.free_bits_kl); the "kl" metric is then the floored value. 0: plain KL.
+    kl_free_nats: float = 0.0
     val_fraction: float = 0.1  # of the runs (whole episodes) held out for validation
     # "mse" is the report's; "wrapped" is 2 (1 - cos(prediction - target)), periodic in 2 pi, so
     # a speaker behind the robot (targets near +pi and -pi) is one target, not two that average
@@ -78,8 +85,16 @@ class StudyConfig:
             self.augment in augment.AUGMENTATIONS,
             f"study.augment must be one of {augment.AUGMENTATIONS}, got {self.augment!r}",
         )
-        for name in ("kl_weight", "image_weight", "action_weight", "l2", "kl_warmup_epochs"):
+        for name in (
+            "kl_weight",
+            "image_weight",
+            "action_weight",
+            "l2",
+            "kl_warmup_epochs",
+            "kl_free_nats",
+        ):
             require(getattr(self, name) >= 0, f"study.{name} must be >= 0")
+        require(self.image_l2 is None or self.image_l2 >= 0, "study.image_l2 must be >= 0")
         self.vae.validate()
         self.cnn.validate()
 
@@ -105,7 +120,7 @@ def action_error(predicted: jax.Array, target: jax.Array, kind: str = "mse") -> 
     return jnp.square(predicted - target)
 
 
-def terms_fn(model, action_loss: str = "mse"):
+def terms_fn(model, action_loss: str = "mse", kl_free_nats: float = 0.0):
     """per_sample_terms(params, images, actions, rng, train) -> {term: [B]} for the model."""
 
     def cnn_terms(params, images, actions, rng, train):
@@ -120,9 +135,8 @@ def terms_fn(model, action_loss: str = "mse"):
             out = model.apply(params, images, k_z, False)
             image, action = model.apply(params, out["mean"], method=VAE.decode)
             out = dict(out, image=image, action=action)
-        kl = -0.5 * jnp.sum(1.0 + out["log_var"] - out["mean"] ** 2 - jnp.exp(out["log_var"]), -1)
         return {
-            "kl": kl,
+            "kl": losses.free_bits_kl(out["mean"], out["log_var"], kl_free_nats),
             "image": jnp.mean(jnp.square(out["image"] - images), axis=(1, 2, 3)),
             "action": action_error(out["action"], actions, action_loss),
         }
@@ -141,7 +155,13 @@ def phases(name: str, cfg: StudyConfig) -> list[pretrain.Phase]:
         joint = dict(image_branch, **action_only)
         return [pretrain.Phase("joint", joint, None, cfg.epochs, "action", warmup)]
     first = pretrain.Phase(
-        "image", image_branch, ("encoder", "image_decoder"), cfg.image_epochs, None, warmup
+        "image",
+        image_branch,
+        ("encoder", "image_decoder"),
+        cfg.image_epochs,
+        select_best=None,
+        warmup_epochs=warmup,
+        l2=cfg.image_l2,
     )
     learners = ("action_decoder",) if name == "vae2" else ("encoder", "action_decoder")
     return [first, pretrain.Phase("action", action_only, learners, cfg.epochs, "action")]
@@ -212,7 +232,7 @@ def _fit_logged(name, params, model, phase_list, cfg, data, split, seed, log):
     start = time.perf_counter()
     params, history = pretrain.fit(
         params,
-        terms_fn(model, cfg.action_loss),
+        terms_fn(model, cfg.action_loss, cfg.kl_free_nats),
         phase_list,
         data,
         *split,

@@ -6,10 +6,21 @@ import jax
 import jax.numpy as jnp
 
 
+def kl_per_dim(mean: jax.Array, log_var: jax.Array) -> jax.Array:
+    """KL(N(mean, exp(log_var)) || N(0, 1)) of each latent dimension, elementwise."""
+    return -0.5 * (1.0 + log_var - jnp.square(mean) - jnp.exp(log_var))
+
+
 def kl_to_standard_normal(mean: jax.Array, log_var: jax.Array) -> jax.Array:
     """KL(N(mean, exp(log_var)) || N(0, I)), summed over latent dims [B, Z], batch mean."""
-    per_dim = -0.5 * (1.0 + log_var - jnp.square(mean) - jnp.exp(log_var))
-    return jnp.mean(jnp.sum(per_dim, axis=-1))
+    return jnp.mean(jnp.sum(kl_per_dim(mean, log_var), axis=-1))
+
+
+def free_bits_kl(mean: jax.Array, log_var: jax.Array, free_nats: float) -> jax.Array:
+    """Per-sample KL [B] with each dimension's KL floored at free_nats ("free bits", Kingma et
+    al. 2016): below the floor it has no gradient, so the prior cannot pull a dimension the
+    decoder does not read yet all the way to zero. free_nats = 0 is the plain KL."""
+    return jnp.sum(jnp.maximum(kl_per_dim(mean, log_var), free_nats), axis=-1)
 
 
 def mse(prediction: jax.Array, target: jax.Array) -> jax.Array:

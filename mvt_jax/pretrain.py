@@ -45,6 +45,7 @@ class Phase(NamedTuple):
     # term -> epochs over which its weight ramps linearly from 0 (e.g. a KL warm-up, so the
     # encoder carries information before the prior pulls on it); terms left out start at full.
     warmup_epochs: Mapping[str, float] = {}
+    l2: float | None = None  # weight of the regulariser in this phase; None: fit's l2
 
 
 def to_float_images(images_u8: jax.Array) -> jax.Array:
@@ -255,7 +256,9 @@ def fit(
         optimizer = make_optimizer(params, learning_rate, phase.trainable)
         warmup = {k: round(v * steps_per_epoch) for k, v in phase.warmup_epochs.items()}
         epoch_fn = make_epoch(
-            make_loss(terms_fn, phase.weights, l2, regulariser, warmup),
+            make_loss(
+                terms_fn, phase.weights, l2 if phase.l2 is None else phase.l2, regulariser, warmup
+            ),
             optimizer,
             mesh=mesh,
             augment=augment,

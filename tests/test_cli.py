@@ -6,6 +6,12 @@ import json
 
 import eval as eval_cli
 import train as train_cli
+from mvt_jax import pipeline
+
+# The cpu-smoke run's own evaluation length: eval.py calls of the same shape reuse its compiled
+# rollouts (through the persistent cache), ~25 s less on a 2-core CPU than a shorter rollout.
+SMOKE_EVAL = pipeline.make_config("cpu-smoke", []).eval
+EVAL_ARGS = ["--runs", str(SMOKE_EVAL.runs), "--steps", str(SMOKE_EVAL.steps)]
 
 
 def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
@@ -41,23 +47,14 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
     for stage in ("[collect] reusing", "[pretrain] reusing", "[eval] reusing"):
         assert stage in out
     # eval.py scores a checkpoint folder written by train.py.
-    eval_argv = [
-        "--preset",
-        "cpu-smoke",
-        "--policy",
-        str(run / "checkpoints/cnn"),
-        "--runs",
-        "2",
-        "--steps",
-        "20",
-    ]
+    eval_argv = ["--preset", "cpu-smoke", "--policy", str(run / "checkpoints/cnn"), *EVAL_ARGS]
     assert eval_cli.main(eval_argv) == 0
     assert "cnn" in capsys.readouterr().out
     # ... and refuses to roll it out in an env that renders another image size.
     assert eval_cli.main(eval_argv + ["--config.env.image_size=48"]) == 2
     assert "trained on 32x32" in capsys.readouterr().err
     # eval.py RUN_DIR scores every policy of the run and writes a GIF of the best one.
-    run_argv = [str(run), "--runs", "2", "--steps", "20", "--gif-steps", "4"]
+    run_argv = [str(run), *EVAL_ARGS, "--gif-steps", "4"]
     assert eval_cli.main(run_argv) == 0
     out = capsys.readouterr().out
     assert "ppo-latent" in out and "vae1" in out and "perfect" in out
@@ -89,10 +86,7 @@ def test_eval_prints_table_and_writes_json(tmp_path, capsys):
         "cpu-smoke",
         "--policy",
         "random",
-        "--runs",
-        "3",
-        "--steps",
-        "40",
+        *EVAL_ARGS,
         "--json",
         str(path),
     ]
@@ -100,7 +94,7 @@ def test_eval_prints_table_and_writes_json(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "perfect" in out and "random" in out and "ratio_to_perfect" in out
     rows = {r["policy"]: r for r in json.loads(path.read_text())["rows"]}
-    assert len(rows["random"]["runs"]) == 3
+    assert len(rows["random"]["runs"]) == SMOKE_EVAL.runs
     assert rows["perfect"]["ratio_to_perfect"] == 1.0
     assert rows["random"]["median"] < rows["perfect"]["median"]
 

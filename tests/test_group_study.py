@@ -103,6 +103,15 @@ def test_kl_is_zero_at_the_prior_and_positive_elsewhere():
     assert float(losses.kl_to_standard_normal(zeros + 0.3, zeros - 0.2)) > 0
 
 
+def test_free_bits_floor_each_dimension_and_stop_its_gradient():
+    # Per dim: mean 0.1 -> KL 0.005 (under the 0.5 floor); mean 2 -> KL 2 (over it).
+    mean, log_var = jnp.array([[0.1, 2.0]]), jnp.zeros((1, 2))
+    assert float(losses.free_bits_kl(mean, log_var, 0.0)[0]) == pytest.approx(0.005 + 2.0)
+    assert float(losses.free_bits_kl(mean, log_var, 0.5)[0]) == pytest.approx(0.5 + 2.0)
+    grad = jax.grad(lambda m: losses.free_bits_kl(m, log_var, 0.5)[0])(mean)
+    np.testing.assert_allclose(grad, [[0.0, 2.0]])  # d KL / d mean = mean above the floor
+
+
 def test_l2_penalty_covers_only_convolution_kernels():
     params = {
         "conv0": {"kernel": jnp.ones((2, 2)), "bias": jnp.ones(2)},
@@ -171,6 +180,18 @@ def test_kl_warmup_ramps_the_weight_from_zero():
     assert total(None) == pytest.approx(4.0)
     warm = group_study.phases("vae2", dataclasses.replace(CFG, kl_warmup_epochs=2.5))[0]
     assert warm.name == "image" and warm.warmup_epochs == {"kl": 2.5}
+
+
+def test_a_phase_l2_replaces_the_study_l2(tiny_data):
+    """study.image_l2 sets the regulariser of the image phase only; fit's l2 elsewhere."""
+    _, data = tiny_data
+    image, action = group_study.phases("vae3", dataclasses.replace(CFG, image_l2=0.0))
+    assert image.l2 == 0.0 and action.l2 is None
+    phase = group_study.phases("cnn", CFG)[0]._replace(epochs=1, select_best=None)
+    for l2, same in ((None, False), (0.0, True)):
+        _, _, _, history = _train("cnn", data, [phase._replace(l2=l2)])
+        record = history[-1]
+        assert (record["train/loss/total"] == record["train/loss/action"]) == same, l2
 
 
 def test_median_of_five_runs_is_the_third_best():
