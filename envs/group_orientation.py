@@ -63,8 +63,10 @@ class GroupConfig:
     heading_reset_prob: float = 0.0
     image_size: int = 64
     # How the view's layers are composited (raster2d.COMPOSITE_METHODS): the same image from
-    # differently shaped programs, for the GPU compile time (benchmarks/group_compile_probe.py).
-    render_composite: str = "scan"
+    # differently shaped programs. "unrolled" renders 1,024 views in 0.8-1.0 ms on an H200
+    # against 1.55 ms for "scan", and compiles in 3.7 s against 0.5 s (the session-5 renderer
+    # took ~59 s); on a CPU it is also the faster (benchmarks/group_compile_probe.py, RESULTS.md).
+    render_composite: str = "unrolled"
     conversation: conv.ConversationConfig = dataclasses.field(
         default_factory=conv.ConversationConfig
     )

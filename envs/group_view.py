@@ -55,7 +55,7 @@ def render_group(
     robot_heading: jax.Array,
     people_xy: jax.Array,
     conversation: ConversationState,
-    composite: str = "scan",
+    composite: str = "unrolled",
 ) -> jax.Array:
     """Top-down RGB image [size, size, 3] float32 in [0, 1] of one world.
 

@@ -138,17 +138,18 @@ PRESETS = {
     # ReLU image output) at 64x64, then PPO (4,096 envs) on the latent, privileged state, pixels.
     "paper": lambda: _preset(
         "paper",
-        study=group_study.StudyConfig(vae=VAEConfig(image_activation="relu")),
+        study=group_study.StudyConfig(),
         policies=("latent", "privileged", "pixels"),
         ppo=_GPU_PPO,
     ),
     # The one-command GPU pipeline (issue 4: data, VAE, PPO, evaluation in minutes): 64x64, 4x the
-    # report's data, the joint VAE with the settings that learn, PPO on its latent at 4,096 envs.
+    # report's data, the joint VAE with the settings that learn (0.85 of perfect at 60 epochs on
+    # an H200, RESULTS.md session 7), PPO on its latent at 4,096 envs.
     "gpu": lambda: _preset(
         "gpu",
         data=group_data.GroupDataConfig(num_runs=400, zero_action_target=2000),
         study=group_study.StudyConfig(
-            models=("vae1",), epochs=30, batch_size=256, **_LEARNING_STUDY
+            models=("vae1",), epochs=60, batch_size=256, **_LEARNING_STUDY
         ),
         ppo=_GPU_PPO,
     ),

@@ -28,8 +28,11 @@ class VAEConfig:
     latent_dim: int = 10
     decoder_channels: int = 64  # channels of the Dense layer's map
     deconv_features: tuple[int, ...] = (64, 32)  # then a last transposed conv to 3 channels
-    # The report's last layer is a ReLU; a sigmoid keeps reconstructions inside [0, 1].
-    image_activation: Literal["relu", "sigmoid"] = "sigmoid"
+    # The report's last layer is a ReLU, and it is the default: with a sigmoid, Adam at 1e-3
+    # drives the mostly white images' logits to ~30 within an epoch, the MSE's gradient vanishes
+    # there, the decoder never reads z and the KL alone collapses the encoder (RESULTS.md,
+    # session 7). A sigmoid keeps reconstructions inside [0, 1].
+    image_activation: Literal["relu", "sigmoid"] = "relu"
     # How each x2 step of the decoder upsamples: the report's stride-2 transposed convolution, or
     # a 3x3 convolution to 4x the channels rearranged into a 2x2 block of pixels (sub-pixel):
     # same output shapes and receptive field, ordinary convolutions (see RESULTS.md for speed).

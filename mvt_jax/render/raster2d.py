@@ -126,7 +126,7 @@ COMPOSITE_METHODS = ("unrolled", "scan", "product")
 
 
 def composite(
-    background: jax.Array, colors: jax.Array, alphas: jax.Array, method: str = "scan"
+    background: jax.Array, colors: jax.Array, alphas: jax.Array, method: str = "unrolled"
 ) -> jax.Array:
     """Layers colors [L, 3] with per-pixel alphas [L, H, W] composited back to front (layer 0
     first) with `over` onto a flat background [3] -> [H, W, 3].
