@@ -48,16 +48,17 @@ class StudyConfig:
     action_weight: float = 1.0
     l2: float = 5e-4
     # The L2 weight in the image phase of vae2 / vae3; None: `l2`, the report's. Against the
-    # per-pixel image MSE (~0.03) the report's L2 (5e-4 x ~88) wins and the convolutions decay
-    # to nothing before the action phase needs them (RESULTS.md, session 6).
+    # per-pixel image MSE (~0.03) the report's L2 (5e-4 x ~88) is the larger term and decays
+    # the convolutions while nothing else trains them.
     image_l2: float | None = None
-    # Epochs over which the KL weight ramps up from 0 in every phase with a KL term. Without it
-    # the image phase of vae2 / vae3 kills the encoder (its ReLUs die and q(z|x) collapses onto
-    # the prior); 5 epochs kept that latent alive, though it still did not carry the speaker
-    # (RESULTS.md, session 6). 0: the report's constant weight.
+    # Epochs over which the KL weight ramps up from 0 in every phase with a KL term; 0: the
+    # report's constant weight.
     kl_warmup_epochs: float = 0.0
     # Free bits: the KL of each latent dimension below this many nats (per sample) is not
     # penalised (losses.free_bits_kl); the "kl" metric is then the floored value. 0: plain KL.
+    # These three keep the image phase's encoder from collapsing while the decoder does not yet
+    # read z; procedure 3 learned with image_l2=0, kl_warmup_epochs=5, kl_free_nats=0.5 and the
+    # ReLU image output (RESULTS.md, session 7: which of them is needed is not separated).
     kl_free_nats: float = 0.0
     val_fraction: float = 0.1  # of the runs (whole episodes) held out for validation
     # "mse" is the report's; "wrapped" is 2 (1 - cos(prediction - target)), periodic in 2 pi, so
