@@ -58,7 +58,7 @@ class StudyConfig:
     # penalised (losses.free_bits_kl); the "kl" metric is then the floored value. 0: plain KL.
     # These three keep the image phase's encoder from collapsing while the decoder does not yet
     # read z; procedure 3 learned with image_l2=0, kl_warmup_epochs=5, kl_free_nats=0.5 and the
-    # ReLU image output (RESULTS.md, session 7: which of them is needed is not separated).
+    # ReLU image output; with the ReLU output alone it stayed near chance (RESULTS.md, session 7).
     kl_free_nats: float = 0.0
     val_fraction: float = 0.1  # of the runs (whole episodes) held out for validation
     # "mse" is the report's; "wrapped" is 2 (1 - cos(prediction - target)), periodic in 2 pi, so
