@@ -132,7 +132,9 @@ PRESETS = {
         study=group_study.StudyConfig(
             models=("vae1",), epochs=30, vae=_QUICK_VAE, **_LEARNING_STUDY
         ),
-        ppo=ppo.PPOConfig(num_timesteps=400_000, num_evals=5),
+        # PPO at 3e-4: at 1e-3 it reached 0.26 of perfect even on the privileged state, 0.98 at
+        # 3e-4; on the latent 0.61 against 0.54 (RESULTS.md, session 7).
+        ppo=ppo.PPOConfig(num_timesteps=400_000, num_evals=5, learning_rate=3e-4),
     ),
     # Ma's study as the report ran it (all four models, 150 epochs, Adam 1e-4, KL weight 8,
     # ReLU image output) at 64x64, then PPO (4,096 envs) on the latent, privileged state, pixels.
