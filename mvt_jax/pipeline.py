@@ -140,7 +140,6 @@ PRESETS = {
     # ReLU image output) at 64x64, then PPO (4,096 envs) on the latent, privileged state, pixels.
     "paper": lambda: _preset(
         "paper",
-        study=group_study.StudyConfig(),
         policies=("latent", "privileged", "pixels"),
         ppo=_GPU_PPO,
     ),

@@ -28,9 +28,9 @@ class VAEConfig:
     latent_dim: int = 10
     decoder_channels: int = 64  # channels of the Dense layer's map
     deconv_features: tuple[int, ...] = (64, 32)  # then a last transposed conv to 3 channels
-    # The report's last layer is a ReLU, and it is the default: with a sigmoid, Adam at 1e-3
-    # drives the mostly white images' logits to ~30 within an epoch, the MSE's gradient vanishes
-    # there, the decoder never reads z and the KL alone collapses the encoder (RESULTS.md,
+    # The report's last layer is a ReLU, and it is the default: with a sigmoid (Adam 1e-3) the
+    # mostly white images' logits ended at 29 +- 10, the image MSE never moved from its first
+    # epoch, the decoder never read z and the KL alone collapsed the encoder (RESULTS.md,
     # session 7). A sigmoid keeps reconstructions inside [0, 1].
     image_activation: Literal["relu", "sigmoid"] = "relu"
     # How each x2 step of the decoder upsamples: the report's stride-2 transposed convolution, or
