@@ -11,8 +11,11 @@ Examples:
 from __future__ import annotations
 
 import sys
+import time
 
-from mvt_jax import cli, pipeline
+STARTED = time.perf_counter()  # before the imports: jax, brax and mujoco take seconds to load
+
+from mvt_jax import cli, pipeline  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     pipeline.train(cfg, folder, stop_after=args.rest.stop_after, models=models)
+    print(f"[train] {time.perf_counter() - STARTED:.1f} s since the process started")
     return 0
 
 

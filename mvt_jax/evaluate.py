@@ -5,7 +5,7 @@ policy measured in the same call as the reference."""
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -39,32 +39,58 @@ def uniform_random_policy(cfg: GroupConfig) -> Policy:
     return lambda obs, rng: random_action(rng, cfg)
 
 
-def _returns_fn(env: Env, policy: Policy, steps: int):
-    """Jitted keys [R] -> cumulative rewards [R]. Not cached: policies are fresh closures (often
-    over a checkpoint's params), so a cache would never hit and would keep them alive."""
+# An action function on one world's whole State (scripted experts read the env's info).
+StateAct = Callable[[object, jax.Array], jax.Array]
 
-    def run(key):
-        k_reset, k_policy = jax.random.split(key)
-        state = env.reset(k_reset)
 
-        def body(carry, key):
-            state, total = carry
-            state = env.step(state, policy(state.obs, key))
-            return (state, total + state.reward), None
+def policy_rollouts(
+    env: Env,
+    acts: Sequence[StateAct],
+    rng: jax.Array,
+    runs: int,
+    steps: int,
+    record: Callable[[object], jax.Array],
+) -> np.ndarray:
+    """record(state) after every step of `runs` runs of every policy -> [policies, runs, steps].
 
-        keys = jax.random.split(k_policy, steps)
-        return jax.lax.scan(body, (state, jnp.zeros(())), keys)[0][1]
+    Every policy meets the same worlds (the same reset and policy keys); only its actions
+    differ. One compiled program for all of them: the env step is traced once and each world
+    picks its policy with lax.switch. Under vmap every policy's action is computed for every
+    world (each encoder included), which costs little beside one env-step compile per policy.
+    """
+    if runs < 1 or steps < 1:
+        raise ValueError(f"runs and steps must be >= 1, got runs={runs}, steps={steps}")
+    branches = list(acts)
 
-    return jax.jit(jax.vmap(run))
+    def run(index, key):
+        k_reset, k_act = jax.random.split(key)
+
+        def body(state, key):
+            state = env.step(state, jax.lax.switch(index, branches, state, key))
+            return state, record(state)
+
+        return jax.lax.scan(body, env.reset(k_reset), jax.random.split(k_act, steps))[1]
+
+    # Not cached: acts are fresh closures (often over a checkpoint's params), so a cache would
+    # never hit and would keep them alive; the persistent compilation cache still applies.
+    every = jax.jit(jax.vmap(jax.vmap(run, (None, 0)), (0, None)))
+    return np.asarray(every(jnp.arange(len(branches)), jax.random.split(rng, runs)))
+
+
+def _on_observation(policy: Policy) -> StateAct:
+    return lambda state, key: policy(state.obs, key)
 
 
 def cumulative_rewards(
     env: Env, policy: Policy, rng: jax.Array, runs: int, steps: int
 ) -> np.ndarray:
     """Cumulative reward of each of `runs` independent runs of `steps` steps -> [runs]."""
-    if runs < 1 or steps < 1:
-        raise ValueError(f"runs and steps must be >= 1, got runs={runs}, steps={steps}")
-    return np.asarray(_returns_fn(env, policy, steps)(jax.random.split(rng, runs)))
+    rewards = policy_rollouts(env, [_on_observation(policy)], rng, runs, steps, _reward)
+    return rewards[0].sum(-1)
+
+
+def _reward(state) -> jax.Array:
+    return state.reward
 
 
 def rollout_frames(env: Env, act: Callable, rng: jax.Array, steps: int) -> np.ndarray:
@@ -92,12 +118,11 @@ def rollout_frames(env: Env, act: Callable, rng: jax.Array, steps: int) -> np.nd
 def score_policies(
     env: Env, policies: Mapping[str, Policy], cfg: EvalConfig, seed: int
 ) -> dict[str, np.ndarray]:
-    """Cumulative rewards [runs] of each policy. Every policy meets the same worlds and the same
-    conversations (same reset keys); only its own actions differ."""
-    key = jax.random.PRNGKey(seed)
-    return {
-        name: cumulative_rewards(env, p, key, cfg.runs, cfg.steps) for name, p in policies.items()
-    }
+    """Cumulative rewards [runs] of each policy, all on the same worlds and conversations (same
+    reset keys), in one compiled program (policy_rollouts)."""
+    acts = [_on_observation(p) for p in policies.values()]
+    rewards = policy_rollouts(env, acts, jax.random.PRNGKey(seed), cfg.runs, cfg.steps, _reward)
+    return dict(zip(policies, rewards.sum(-1), strict=True))
 
 
 def score_table(returns: Mapping[str, np.ndarray], reference: str = "perfect") -> list[dict]:

@@ -19,13 +19,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action, random_action
 from mvt_jax import config as config_lib
+from mvt_jax import evaluate, viz
 from mvt_jax import peg_representation as rep
-from mvt_jax import viz
 from mvt_jax.config import require
 from mvt_jax.data import peg as peg_data
 from mvt_jax.data.group import to_uint8
@@ -33,7 +32,7 @@ from mvt_jax.models.multimodal import MODALITIES
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation
 from mvt_jax.pretrain import to_float_images
-from mvt_jax.run_folder import log_metrics, train_ppo
+from mvt_jax.run_folder import StageClock, log_metrics, train_ppo
 
 
 def _model_change(**fields) -> Callable:
@@ -374,37 +373,26 @@ def stage_ppo(folder: Path, cfg: PegTrainConfig, representations: dict[str, Path
 
 
 # A peg policy acts on one world's State (the heuristic reads the env's privileged info).
-StatePolicy = Callable[[object, jax.Array], jax.Array]
+StatePolicy = evaluate.StateAct
 
 
 def success_rates(
     env: PegInsertion, policies: dict[str, StatePolicy], episodes: int, steps: int, seed: int
 ) -> dict[str, dict]:
     """{policy: {success_at_end, ever_inserted, median_first_success_step}} over `episodes`
-    episodes of `steps` control steps each; every policy meets the same worlds (same keys).
-
-    One compiled program for all policies: the env step is traced once and each world picks
-    its policy with lax.switch. Under vmap every policy's action is computed for every world
-    (each latent policy's encoder included); the compile saved outweighed that at the smoke
-    preset's size on CPU (54 -> 37 s for 3 policies), not measured at GPU scale.
-    """
+    episodes of `steps` control steps each; every policy meets the same worlds (same keys), all
+    in one compiled program (evaluate.policy_rollouts: 54 -> 37 s of compile for 3 policies at
+    the smoke preset's size on CPU against one program per policy)."""
     names = list(policies)
-    branches = [policies[n] for n in names]
-
-    def run(index, key):
-        k_reset, k_act = jax.random.split(key)
-        state = env.reset(k_reset)
-
-        def body(state, key):
-            action = jax.lax.switch(index, branches, state, key)
-            state = env.step(state, action)
-            return state, state.metrics["success"]
-
-        return jax.lax.scan(body, state, jax.random.split(k_act, steps))[1]
-
-    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    every = jax.jit(jax.vmap(jax.vmap(run, (None, 0)), (0, None)))
-    done = np.asarray(every(jnp.arange(len(names)), keys)) > 0  # [policies, episodes, steps]
+    success = evaluate.policy_rollouts(
+        env,
+        [policies[n] for n in names],
+        jax.random.PRNGKey(seed),
+        episodes,
+        steps,
+        lambda state: state.metrics["success"],
+    )
+    done = success > 0  # [policies, episodes, steps]
     rates = {}
     for name, d in zip(names, done, strict=True):
         ever = d.any(1)
@@ -558,22 +546,30 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
     cfg.validate()
     require(stop_after in STAGES, f"stop_after must be one of {STAGES}, got {stop_after!r}")
     print(f"run folder: {folder}")
-    data = stage_collect(folder, cfg)
+    clock = StageClock()
+    with clock.stage("collect"):
+        data = stage_collect(folder, cfg)
     summary = summarise_dataset(data, cfg)
     print(summary)
     if stop_after == "collect":
         return folder
-    representations = stage_pretrain(folder, cfg, data)
+    with clock.stage("pretrain"):
+        representations = stage_pretrain(folder, cfg, data)
     del data  # the PPO and evaluation stages do not read the dataset
     rep_rows = representation_rows(representations)
     if stop_after == "pretrain":
         return folder
-    policies = stage_ppo(folder, cfg, representations)
+    with clock.stage("ppo"):
+        policies = stage_ppo(folder, cfg, representations)
     if stop_after == "ppo":
         return folder
-    rows = stage_evaluate(folder, cfg, policies)
+    with clock.stage("evaluate"):
+        rows = stage_evaluate(folder, cfg, policies)
     tables = markdown_tables(rep_rows, rows, cfg.eval)
     print(tables)
+    clock.log(folder)
+    timing = clock.markdown()
+    print(timing)
     report = folder / "report.md"
     report.write_text(
         f"# {folder.name}\n\npeg task, preset `{cfg.preset}`, seed {cfg.seed}, "
@@ -581,6 +577,8 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
         + "\n".join(f"- {line}" for line in summary.splitlines())
         + "\n\n"
         + tables
+        + "\n"
+        + timing
     )
     print(f"wrote {report}")
     return folder

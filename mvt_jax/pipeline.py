@@ -28,7 +28,7 @@ from mvt_jax.data import store
 from mvt_jax.models.conv_vae import VAEConfig
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import OBSERVATIONS, PolicyObservation, frozen_encoder
-from mvt_jax.run_folder import log_metrics, open_run, train_ppo
+from mvt_jax.run_folder import StageClock, log_metrics, open_run, train_ppo
 
 TASKS = ("group", "peg")
 
@@ -90,11 +90,14 @@ _QUICK_VAE = VAEConfig(upsampling="subpixel", decoder_channels=32, deconv_featur
 # periodic action loss (0.73 of perfect against MSE's 0.58 for the same CNN on CPU).
 _LEARNING_STUDY = {"learning_rate": 1e-3, "kl_weight": 1e-4, "action_loss": "wrapped"}
 # PPO at GPU scale: 4,096 envs, 40,960 env steps per iteration, 4 x 4 minibatch updates each.
+# Learning rate 3e-4 as in `quick`: at 1e-3 the latent policy plateaued at 0.62 of perfect on an
+# H200 (RESULTS.md, session 7) and on CPU even the privileged state reached only 0.26.
 _GPU_PPO = ppo.PPOConfig(
     num_timesteps=3_000_000,
     num_envs=4096,
     batch_size=1024,
     num_minibatches=4,
+    learning_rate=3e-4,
     num_evals=5,
     num_eval_envs=256,
 )
@@ -406,7 +409,9 @@ def train(
     check_models(cfg, models)
     folder = folder or open_run(cfg)
     print(f"run folder: {folder}")
-    arrays, meta = stage_collect(folder, cfg)
+    clock = StageClock()
+    with clock.stage("collect"):
+        arrays, meta = stage_collect(folder, cfg)
     summary = summarise_dataset(arrays, meta)
     print(summary)
     figure = folder / "figures" / "dataset.png"
@@ -414,26 +419,33 @@ def train(
         viz.dataset_figure(arrays, meta["data"]["heading_reset_probs"], folder / "figures")
     if stop_after == "collect":
         return folder
-    checkpoints = stage_pretrain(folder, cfg, arrays, only=models)
+    with clock.stage("pretrain"):
+        checkpoints = stage_pretrain(folder, cfg, arrays, only=models)
     missing = [m for m in cfg.study.models if m not in checkpoints]
     if stop_after == "pretrain" or missing:
         if missing and stop_after != "pretrain":
             print(f"[eval] waiting for {missing}: run again without --models to evaluate")
         return folder
-    policies = stage_ppo(folder, cfg, checkpoints)
+    with clock.stage("ppo"):
+        policies = stage_ppo(folder, cfg, checkpoints)
     if stop_after == "ppo":
         return folder
-    rows = stage_evaluate(folder, cfg, checkpoints, policies)
+    with clock.stage("evaluate"):
+        rows = stage_evaluate(folder, cfg, checkpoints, policies)
     table = evaluate.format_table(rows, cfg.eval.steps)
     print(table)
     report = folder / "report.md"
+    clock.log(folder)
+    timing = clock.markdown()
+    print(timing)
     report.write_text(
         f"# {folder.name}\n\npreset `{cfg.preset}`, seed {cfg.seed}\n\n## Dataset\n\n"
         + "\n".join(f"- {line}" for line in summary.splitlines())
         + f"\n\n![dataset]({figure.relative_to(folder)})\n\n"
         + f"## Closed-loop scores ({cfg.eval.runs} runs x {cfg.eval.steps} steps)\n\n"
         + evaluate.markdown_table(rows)
-        + "\n"
+        + "\n\n"
+        + timing
     )
     print(f"wrote {report}")
     return folder

@@ -3,9 +3,11 @@ checkpoints, figures and report.md, for every task."""
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import secrets
+import time
 from pathlib import Path
 
 from tensorboardX import SummaryWriter
@@ -77,3 +79,41 @@ def train_ppo(folder: Path, name: str, env, cfg, out: Path, seed: int) -> Path:
     )
     viz.ppo_curve(out / "progress.jsonl", folder / "figures" / f"{name}.png")
     return policy
+
+
+class StageClock:
+    """Wall seconds of each stage in this call (compiles included), for report.md: where a
+    run's time goes is the first thing to know when making it faster."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
+
+    def log(self, folder: Path) -> None:
+        """One metrics record {stage: timing, seconds/<stage>: s, seconds/total: s}."""
+        total = time.perf_counter() - self.start
+        record = {f"seconds/{k}": v for k, v in self.seconds.items()}
+        log_metrics(folder, {"stage": "timing", **record, "seconds/total": total})
+
+    def markdown(self) -> str:
+        total = time.perf_counter() - self.start
+        lines = [
+            "## Wall time of this call (stages reused from an earlier call take ~0 s)",
+            "",
+            "| stage | seconds |",
+            "|---|---:|",
+        ]
+        lines += [f"| {name} | {s:.1f} |" for name, s in self.seconds.items()]
+        lines.append(
+            f"| other (setup, figures, report) | {total - sum(self.seconds.values()):.1f} |"
+        )
+        lines.append(f"| total (imports not included) | {total:.1f} |")
+        return "\n".join(lines) + "\n"

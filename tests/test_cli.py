@@ -40,7 +40,8 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert json.loads((run / "config.json").read_text())["seed"] == 3
     rows = {r["policy"]: r for r in json.loads((run / "eval.json").read_text())["rows"]}
     assert set(rows) == {"perfect", "random", "vae1", "cnn", "ppo-latent"}
-    assert "| cnn |" in (run / "report.md").read_text()
+    report = (run / "report.md").read_text()
+    assert "| cnn |" in report and "| ppo | " in report  # the scores and where the time went
     # A second run on the same folder reuses every finished stage.
     assert train_cli.main(argv) == 0
     out = capsys.readouterr().out

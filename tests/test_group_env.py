@@ -127,17 +127,22 @@ def test_speaker_is_drawn_where_it_stands(group_env, group_states):
 
 def test_perfect_policy_near_maximum_and_3x_random(group_env):
     runs, steps = 4, 100
-    key = jax.random.PRNGKey(1)
-    perfect = evaluate.cumulative_rewards(
-        group_env, evaluate.perfect_policy(SMALL_GROUP), key, runs, steps
-    )
-    random = evaluate.cumulative_rewards(
-        group_env, evaluate.uniform_random_policy(SMALL_GROUP), key, runs, steps
-    )
+    policies = {
+        "perfect": evaluate.perfect_policy(SMALL_GROUP),
+        "random": evaluate.uniform_random_policy(SMALL_GROUP),
+    }
+    cfg = evaluate.EvalConfig(runs=runs, steps=steps)
+    returns = evaluate.score_policies(group_env, policies, cfg, seed=1)
+    perfect, random = returns["perfect"], returns["random"]
     best = steps * (1.0 + SMALL_GROUP.bonus)
     # The perfect policy only loses the bonus on the step after each change of speaker.
     assert np.all(perfect > 0.7 * best)
     assert np.median(perfect) >= 3.0 * np.median(random)
+    # Scored together (one program, lax.switch per world) = scored alone on the same worlds.
+    alone = evaluate.cumulative_rewards(
+        group_env, policies["perfect"], jax.random.PRNGKey(1), runs, steps
+    )
+    np.testing.assert_allclose(perfect, alone, rtol=1e-6)
 
 
 def test_works_under_brax_training_wrappers(group_env):
