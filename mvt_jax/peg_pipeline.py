@@ -335,19 +335,25 @@ def policy_name(kind: str, representation: str | None = None) -> str:
     return f"ppo-latent-{representation}" if kind == "latent" else f"ppo-{kind}"
 
 
-def acting_env(cfg: PegTrainConfig, episode_length: int | None = None) -> PegInsertion:
-    """The env policies act in: no flow labels (nothing reads them outside the dataset)."""
+def acting_env(
+    cfg: PegTrainConfig, episode_length: int | None = None, images: bool = True
+) -> PegInsertion:
+    """The env policies act in: no flow labels (nothing reads them outside the dataset), and
+    no images for a policy that reads none (`images=False`: nothing to render or compile)."""
     env_cfg = dataclasses.replace(cfg.env, flow_labels=False)
     if episode_length is not None:
         env_cfg = dataclasses.replace(env_cfg, episode_length=episode_length)
+    if not images:
+        env_cfg = dataclasses.replace(env_cfg, image_size=0)
     return PegInsertion(env_cfg)
 
 
 def policy_env(cfg: PegTrainConfig, name: str, representations: dict[str, Path], env=None):
-    """The peg env as the PPO policy `name` sees it (actions already in [-1, 1])."""
-    env = env or acting_env(cfg)
+    """The peg env as the PPO policy `name` sees it (actions already in [-1, 1]); `env` is the
+    one to wrap (evaluation's, shared by every policy), else one made for this policy."""
     if name == "ppo-privileged":
-        return PolicyObservation(env, "privileged")
+        return PolicyObservation(env or acting_env(cfg, images=False), "privileged")
+    env = env or acting_env(cfg)
     encode = frozen_encoder(representations[name.removeprefix("ppo-latent-")])[0]
     return PolicyObservation(env, "latent", encode, extra_keys=("proprio",))
 

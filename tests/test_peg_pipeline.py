@@ -105,6 +105,14 @@ def test_the_peg_latent_is_the_frozen_representation_of_the_observation(peg_run)
     assert np.all(np.isfinite(grad))
 
 
+def test_privileged_ppo_trains_in_an_env_that_renders_nothing():
+    cfg = pipeline.make_config("cpu-smoke", ["task=peg"])
+    env = peg_pipeline.policy_env(cfg, "ppo-privileged", {})
+    obs = jax.eval_shape(env.env.reset, jax.random.PRNGKey(0)).obs
+    assert not any(k.startswith("pixels/") for k in obs)
+    assert env.observation_size == {"state": obs["privileged_state"].shape}
+
+
 def test_eval_scores_a_peg_run_and_writes_a_gif(peg_run, capsys):
     run, _ = peg_run
     assert eval_cli.main([str(run), "--runs", "2", "--steps", "10", "--gif-steps", "3"]) == 0
