@@ -55,6 +55,13 @@ PEG_SHAPES = ("square", "triangle", "hexagon", "round", "semicircle")
 FT_WINDOW = 32
 PRIVILEGED_FIELDS = ("s_x", "s_y", "s_z", "yaw", "v_x", "v_y", "v_z", "yaw_rate")
 _FT_BODY_GAP = 0.01  # m between the wrist joint origin and the sensor body
+# What an episode changes besides the physics (the wrist target, the control-step count, the F/T
+# window) lives in mjx.Data.userdata, not in State.info: brax's AutoResetWrapper restores only
+# pipeline_state and obs when an episode ends, so state kept in info leaked into the next episode
+# (the stale target yanked the reset wrist back to where the last episode had left it, and PPO
+# learned to drift away from the hole). info keeps only what is fixed per world.
+_TARGET, _STEP, _FT = slice(0, 4), 4, slice(5, 5 + FT_WINDOW * 6)
+EPISODE_STATE_SIZE = 5 + FT_WINDOW * 6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,6 +239,7 @@ def build_mjcf(cfg: PegConfig, controller: CartesianWrist | None = None) -> str:
     eye = np.array([0.0, -0.28, 0.22])
     return f"""<mujoco model="peg_insertion">
   <compiler angle="radian" autolimits="true"/>
+  <size nuserdata="{EPISODE_STATE_SIZE}"/>
   <option timestep="{cfg.timestep}" integrator="implicitfast" solver="Newton" cone="pyramidal"
           iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}" impratio="1"/>
   <custom><numeric name="max_geom_pairs" data="{cfg.max_geom_pairs}"/></custom>
@@ -369,19 +377,18 @@ class PegInsertion(Env):
         data = data.replace(ctrl=self.controller.command(data, wrist))
         data = mjx.forward(self._model(friction), data)
         tare = data.sensordata[:6]
+        ft = jnp.zeros((FT_WINDOW, 6))
+        data = _with_episode_state(data, wrist, jnp.zeros(()), ft)
         info = {
             "rng": k_next,
-            "target": wrist,
             "hole": jnp.concatenate([hole_xy, jnp.asarray([cfg.hole_depth])]),
             "friction": friction,
             "tare": tare,
             "camera_offset": jax.random.uniform(
                 k_cam, (3,), minval=-cfg.camera_jitter, maxval=cfg.camera_jitter
             ),
-            "steps": jnp.zeros((), jnp.int32),
         }
-        info["ft"] = jnp.zeros((FT_WINDOW, 6))
-        obs, segmentation = self._observe(data, info["ft"], info)
+        obs, segmentation = self._observe(data, ft, info)
         info["labels"] = {"ee_next": self._ee_pose(data), "contact_next": obs["contact"]}
         if segmentation is not None and cfg.flow_labels:
             # Nothing has moved yet: zero flow, every seen pixel visible (same keys as step's).
@@ -400,7 +407,7 @@ class PegInsertion(Env):
         info = state.info
         model = self._model(info["friction"])
         delta = jnp.clip(action, -1.0, 1.0) * jnp.asarray(cfg.max_delta)
-        start = info["target"]
+        start, step, ft_before = episode_state(state.pipeline_state)
         target = start + delta
 
         def physics(data, fraction):
@@ -412,9 +419,9 @@ class PegInsertion(Env):
         data, readings = jax.lax.scan(physics, state.pipeline_state, fractions)
         # Step reads only pipeline_state and info, never state.obs: observation wrappers
         # (mvt_jax.policy.observation) replace the observation dict between steps.
-        ft = jnp.concatenate([info["ft"], readings])[-FT_WINDOW:]
-
-        info = {**info, "target": target, "steps": info["steps"] + 1, "ft": ft}
+        ft = jnp.concatenate([ft_before, readings])[-FT_WINDOW:]
+        data = _with_episode_state(data, target, step + 1, ft)
+        info = dict(info)
         obs, segmentation = self._observe(data, ft, info)
         labels = {"ee_next": self._ee_pose(data), "contact_next": obs["contact"]}
         if segmentation is not None and cfg.flow_labels:
@@ -488,6 +495,17 @@ class PegInsertion(Env):
         return obs, frame.segmentation
 
 
+def episode_state(data: mjx.Data) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(wrist target [4], control steps taken [] (float), F/T window [FT_WINDOW, 6]) of a world."""
+    u = data.userdata  # [..., EPISODE_STATE_SIZE]: batched worlds work too
+    return u[..., _TARGET], u[..., _STEP], u[..., _FT].reshape(u.shape[:-1] + (FT_WINDOW, 6))
+
+
+def _with_episode_state(data: mjx.Data, target, step, ft) -> mjx.Data:
+    userdata = jnp.concatenate([target, jnp.reshape(step, (1,)), jnp.ravel(ft)])
+    return data.replace(userdata=userdata.astype(data.userdata.dtype))
+
+
 def random_action(rng: jax.Array) -> jax.Array:
     return jax.random.uniform(rng, (4,), minval=-1.0, maxval=1.0)
 
@@ -501,12 +519,11 @@ def heuristic_action(env: PegInsertion, state: State, aim_error: jax.Array | Non
     """
     cfg = env.config
     s = state.obs["privileged_state"][:3]
-    target = state.info["target"]
+    target, t, _ = episode_state(state.pipeline_state)
     if aim_error is not None:
         s = s.at[:2].add(-aim_error)
     xy_error = jnp.linalg.norm(s[:2])
     stuck = (state.obs["contact"] > 0) & (s[2] > -0.003)
-    t = state.info["steps"].astype(jnp.float32)
     radius = jnp.minimum(0.0004 * t, 0.003) * stuck
     spiral = radius * jnp.array([jnp.cos(0.9 * t), jnp.sin(0.9 * t)])
     goal_xy = target[:2] - s[:2] + spiral

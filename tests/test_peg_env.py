@@ -13,6 +13,7 @@ from envs.peg_insertion import (
     PegConfig,
     PegInsertion,
     cross_section,
+    episode_state,
     heuristic_action,
     hole_walls,
     staged_reward,
@@ -84,6 +85,32 @@ def test_heuristic_inserts_and_presses_with_the_controller_force(
     hover = step(heuristic_run[0], jnp.zeros((WORLDS, 4)))
     assert np.all(np.abs(np.asarray(hover.obs["ft"][:, -1, :3])) < 0.05)
     assert np.all(np.asarray(hover.obs["contact"]) == 0.0)
+
+
+def test_an_auto_reset_episode_starts_afresh_under_brax_training_wrappers():
+    """brax's AutoResetWrapper restores only pipeline_state and obs at an episode's end: the
+    wrist target, step count and F/T window must come back with them (they live in userdata)."""
+    from brax.envs.wrappers import training
+
+    env = training.wrap(PegInsertion(PegConfig(image_size=0)), episode_length=3)
+    state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    target0 = np.asarray(episode_state(state.pipeline_state)[0])
+    step = jax.jit(env.step)
+    push = jnp.tile(jnp.array([1.0, 0.0, -1.0, 0.0]), (2, 1))  # +x, down: contact somewhere
+    for _ in range(3):
+        state = step(state, push)
+    np.testing.assert_array_equal(state.done, 1.0)
+    target, steps, ft = episode_state(state.pipeline_state)
+    np.testing.assert_array_equal(target, target0)
+    np.testing.assert_array_equal(steps, 0.0)
+    np.testing.assert_array_equal(ft, 0.0)
+    state = step(state, push)
+    np.testing.assert_allclose(
+        episode_state(state.pipeline_state)[0],
+        target0 + np.array([0.01, 0.0, -0.01, 0.0]),
+        atol=1e-6,
+    )
+    np.testing.assert_array_equal(state.info["steps"], 1)  # brax's counter, not doubled by ours
 
 
 def test_peg_on_the_rim_is_not_a_success(peg_batched):
