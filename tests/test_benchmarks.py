@@ -104,3 +104,15 @@ def test_peg_pretrain_throughput_runs_and_its_peer_is_the_same_network(tmp_path)
     else:
         assert row["pytorch_eager_same_parameter_count"], row
         assert row["pytorch_eager_samples_per_s"] > 0 and row["ours_speedup_vs_pytorch_eager"] > 0
+
+
+def test_peg_privileged_ppo_trains_and_scores_beside_the_heuristic(tmp_path):
+    result = _run(
+        "peg_privileged_ppo.py",
+        *("--timesteps", "640", "--envs", "4", "--evals", "0", "--worlds", "2", "--steps", "5"),
+        tmp_path=tmp_path,
+    )
+    ppo_row, heuristic = result["rows"]
+    assert ppo_row["policy"] == "ppo-privileged" and heuristic["policy"] == "heuristic"
+    assert ppo_row["train_seconds"] > 0 and ppo_row["eval_reward_curve"]
+    assert 0.0 <= ppo_row["ever_inserted"] <= 1.0

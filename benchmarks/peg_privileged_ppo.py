@@ -1,0 +1,84 @@
+"""Can PPO learn the peg task from the privileged state? The env and trainer's learning check.
+
+  python benchmarks/peg_privileged_ppo.py --timesteps 300000 --envs 64      # ~16 min on 2 CPU cores
+  python benchmarks/peg_privileged_ppo.py --timesteps 640 --envs 4 --evals 0 --worlds 2 --steps 5
+
+brax PPO (mvt_jax.policy.ppo, the pipeline's trainer, peg PPO defaults: 100-step episodes,
+discount 0.97) on `privileged_state` with images off, then the trained policy and the scripted
+heuristic scored together on the same `--worlds` episodes of `--steps` control steps
+(peg_pipeline.success_rates). Reports training time (compile included), brax's evaluation reward
+curve and each policy's fraction inserted at the last step, ever inserted, and median first-
+success step. The upper bound the latent policies of the pipeline are compared against.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from timing import header, write_json
+
+from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
+from mvt_jax import peg_pipeline
+from mvt_jax.policy import ppo
+from mvt_jax.policy.observation import PolicyObservation
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--shape", default="square")
+    parser.add_argument("--timesteps", type=int, default=300_000)
+    parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--learning-rate", type=float, default=1e-3)
+    parser.add_argument(
+        "--evals", type=int, default=6, help="brax evaluations; 0: none (one compile fewer)"
+    )
+    parser.add_argument("--worlds", type=int, default=64, help="evaluation episodes")
+    parser.add_argument("--steps", type=int, default=100, help="control steps per episode")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    head = header("peg_privileged_ppo", **{k: v for k, v in vars(args).items() if k != "json"})
+    print(json.dumps(head), flush=True)
+
+    env = PegInsertion(PegConfig(peg_shape=args.shape, image_size=0))
+    wrapped = PolicyObservation(env, "privileged")
+    cfg = peg_pipeline._peg_ppo(
+        observation="privileged",
+        num_timesteps=args.timesteps,
+        num_envs=args.envs,
+        batch_size=args.envs,
+        num_minibatches=8,
+        learning_rate=args.learning_rate,
+        num_evals=max(args.evals, 1),
+        num_eval_envs=min(args.envs, 32),
+        run_evals=args.evals > 0,
+    )
+    with tempfile.TemporaryDirectory() as folder:
+        start = time.perf_counter()
+        policy_dir = ppo.train(wrapped, cfg, Path(folder), seed=args.seed)
+        train_seconds = time.perf_counter() - start
+        curve = [
+            {"step": r["step"], "eval_reward": r.get("eval/episode_reward")}
+            for r in map(json.loads, (Path(folder) / "progress.jsonl").read_text().splitlines())
+        ]
+        act = ppo.load_policy(policy_dir)[0]
+    policies = {
+        "ppo-privileged": lambda state, key: act(wrapped.observe(state.obs), key),
+        "heuristic": lambda state, key: heuristic_action(env, state),
+    }
+    rates = peg_pipeline.success_rates(env, policies, args.worlds, args.steps, args.seed + 1)
+    rows = [{"policy": name, **rate} for name, rate in rates.items()]
+    rows[0].update(train_seconds=train_seconds, eval_reward_curve=curve)
+    for row in rows:
+        print(json.dumps(row), flush=True)
+    write_json(args.json, head, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
