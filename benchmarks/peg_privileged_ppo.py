@@ -33,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shape", default="square")
     parser.add_argument("--timesteps", type=int, default=300_000)
     parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--batch-size", type=int, default=None, help="default: --envs")
+    parser.add_argument("--minibatches", type=int, default=8)
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument(
         "--evals", type=int, default=6, help="brax evaluations; 0: none (one compile fewer)"
@@ -47,12 +49,12 @@ def main(argv: list[str] | None = None) -> int:
 
     env = PegInsertion(PegConfig(peg_shape=args.shape, image_size=0))
     wrapped = PolicyObservation(env, "privileged")
-    cfg = peg_pipeline._peg_ppo(
+    cfg = peg_pipeline.peg_ppo_config(
         observation="privileged",
         num_timesteps=args.timesteps,
         num_envs=args.envs,
-        batch_size=args.envs,
-        num_minibatches=8,
+        batch_size=args.batch_size or args.envs,
+        num_minibatches=args.minibatches,
         learning_rate=args.learning_rate,
         num_evals=max(args.evals, 1),
         num_eval_envs=min(args.envs, 32),

@@ -96,7 +96,7 @@ class PegTrainConfig:
     )
     representations: tuple[str, ...] = ("full",)  # names of ABLATIONS to train
     policies: tuple[str, ...] = ("latent", "privileged")  # PEG_POLICIES; () skips PPO
-    ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: _peg_ppo())
+    ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: peg_ppo_config())
     eval: PegEvalConfig = dataclasses.field(default_factory=PegEvalConfig)
 
     def validate(self) -> None:
@@ -126,7 +126,7 @@ class PegTrainConfig:
         self.eval.validate()
 
 
-def _peg_ppo(**fields) -> ppo.PPOConfig:
+def peg_ppo_config(**fields) -> ppo.PPOConfig:
     """PPO for the peg task: 100-step episodes (the env's), a longer horizon than the group's."""
     return ppo.PPOConfig(**{"episode_length": 100, "discounting": 0.97, **fields})
 
@@ -168,7 +168,7 @@ PRESETS = {
         "quick",
         data=peg_data.PegDataConfig(num_episodes=64, episode_length=50, parallel_episodes=32),
         representation=_representation(batch_size=32, epochs=5),
-        ppo=_peg_ppo(
+        ppo=peg_ppo_config(
             num_timesteps=20_000,
             num_envs=32,
             batch_size=32,
@@ -186,7 +186,7 @@ PRESETS = {
             model=rep.MultimodalConfig(image_size=128), batch_size=64, epochs=20
         ),
         representations=tuple(ABLATIONS),
-        ppo=_peg_ppo(
+        ppo=peg_ppo_config(
             num_timesteps=2_000_000,
             num_envs=2048,
             batch_size=512,
@@ -204,7 +204,7 @@ PRESETS = {
         "gpu",
         data=peg_data.PegDataConfig(num_episodes=2048, episode_length=50, parallel_episodes=1024),
         representation=_representation(batch_size=256, epochs=20),
-        ppo=_peg_ppo(
+        ppo=peg_ppo_config(
             num_timesteps=2_000_000,
             num_envs=4096,
             batch_size=512,
