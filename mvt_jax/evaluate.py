@@ -54,9 +54,11 @@ def policy_rollouts(
     """record(state) after every step of `runs` runs of every policy -> [policies, runs, steps].
 
     Every policy meets the same worlds (the same reset and policy keys); only its actions
-    differ. One compiled program for all of them: the env step is traced once and each world
-    picks its policy with lax.switch. Under vmap every policy's action is computed for every
-    world (each encoder included), which costs little beside one env-step compile per policy.
+    differ. One compiled program for all of them: a loop over policies (lax.map) whose body
+    rolls out the vmapped runs and picks the policy with lax.switch on the loop index, so the
+    env step is compiled once rather than once per policy, and, the index being the same for
+    every world, each step runs only the chosen policy (a switch on a per-world index would
+    run every policy's encoder for every world).
     """
     if runs < 1 or steps < 1:
         raise ValueError(f"runs and steps must be >= 1, got runs={runs}, steps={steps}")
@@ -73,8 +75,11 @@ def policy_rollouts(
 
     # Not cached: acts are fresh closures (often over a checkpoint's params), so a cache would
     # never hit and would keep them alive; the persistent compilation cache still applies.
-    every = jax.jit(jax.vmap(jax.vmap(run, (None, 0)), (0, None)))
-    return np.asarray(every(jnp.arange(len(branches)), jax.random.split(rng, runs)))
+    @jax.jit
+    def every(keys):
+        return jax.lax.map(lambda i: jax.vmap(run, (None, 0))(i, keys), jnp.arange(len(branches)))
+
+    return np.asarray(every(jax.random.split(rng, runs)))
 
 
 def _on_observation(policy: Policy) -> StateAct:

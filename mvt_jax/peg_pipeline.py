@@ -387,8 +387,7 @@ def success_rates(
 ) -> dict[str, dict]:
     """{policy: {success_at_end, ever_inserted, median_first_success_step}} over `episodes`
     episodes of `steps` control steps each; every policy meets the same worlds (same keys), all
-    in one compiled program (evaluate.policy_rollouts: 54 -> 37 s of compile for 3 policies at
-    the smoke preset's size on CPU against one program per policy)."""
+    in one compiled program (evaluate.policy_rollouts)."""
     names = list(policies)
     success = evaluate.policy_rollouts(
         env,
