@@ -421,7 +421,7 @@ class PegInsertion(Env):
         # (mvt_jax.policy.observation) replace the observation dict between steps.
         ft = jnp.concatenate([ft_before, readings])[-FT_WINDOW:]
         data = _with_episode_state(data, target, step + 1, ft)
-        info = dict(info)
+        info = dict(info)  # a copy: labels are added below, the input state stays as it was
         obs, segmentation = self._observe(data, ft, info)
         labels = {"ee_next": self._ee_pose(data), "contact_next": obs["contact"]}
         if segmentation is not None and cfg.flow_labels:

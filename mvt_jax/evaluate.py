@@ -39,7 +39,7 @@ def uniform_random_policy(cfg: GroupConfig) -> Policy:
     return lambda obs, rng: random_action(rng, cfg)
 
 
-# An action function on one world's whole State (scripted experts read the env's info).
+# An action function on one world's whole State (scripted experts read more than obs).
 StateAct = Callable[[object, jax.Array], jax.Array]
 
 

@@ -378,12 +378,8 @@ def stage_ppo(folder: Path, cfg: PegTrainConfig, representations: dict[str, Path
     return trained
 
 
-# A peg policy acts on one world's State (the heuristic reads the env's privileged info).
-StatePolicy = evaluate.StateAct
-
-
 def success_rates(
-    env: PegInsertion, policies: dict[str, StatePolicy], episodes: int, steps: int, seed: int
+    env: PegInsertion, policies: dict[str, evaluate.StateAct], episodes: int, steps: int, seed: int
 ) -> dict[str, dict]:
     """{policy: {success_at_end, ever_inserted, median_first_success_step}} over `episodes`
     episodes of `steps` control steps each; every policy meets the same worlds (same keys), all
@@ -413,9 +409,9 @@ def success_rates(
 def run_policies(
     cfg: PegTrainConfig, env: PegInsertion, folder: Path, policies: dict[str, Path]
 ) -> dict:
-    """{name: StatePolicy}: the heuristic, random actions and every PPO policy of the run."""
+    """{name: evaluate.StateAct}: the heuristic, random actions and every PPO policy of the run."""
     representations = {r: representation_folder(folder, r) for r in cfg.representations}
-    scored: dict[str, StatePolicy] = {
+    scored: dict[str, evaluate.StateAct] = {
         "heuristic": lambda state, key: heuristic_action(env, state),
         "random": lambda state, key: random_action(key),
     }
@@ -572,8 +568,7 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
         rows = stage_evaluate(folder, cfg, policies)
     tables = markdown_tables(rep_rows, rows, cfg.eval)
     print(tables)
-    clock.log(folder)
-    timing = clock.markdown()
+    timing = clock.finish(folder)
     print(timing)
     report = folder / "report.md"
     report.write_text(

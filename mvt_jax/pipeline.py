@@ -435,8 +435,7 @@ def train(
     table = evaluate.format_table(rows, cfg.eval.steps)
     print(table)
     report = folder / "report.md"
-    clock.log(folder)
-    timing = clock.markdown()
+    timing = clock.finish(folder)
     print(timing)
     report.write_text(
         f"# {folder.name}\n\npreset `{cfg.preset}`, seed {cfg.seed}\n\n## Dataset\n\n"

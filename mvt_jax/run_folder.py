@@ -97,23 +97,21 @@ class StageClock:
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
 
-    def log(self, folder: Path) -> None:
-        """One metrics record {stage: timing, seconds/<stage>: s, seconds/total: s}."""
+    def finish(self, folder: Path) -> str:
+        """Logs one metrics record {stage: timing, seconds/<stage>, seconds/total} and returns
+        the same numbers as a markdown table for report.md."""
         total = time.perf_counter() - self.start
         record = {f"seconds/{k}": v for k, v in self.seconds.items()}
         log_metrics(folder, {"stage": "timing", **record, "seconds/total": total})
-
-    def markdown(self) -> str:
-        total = time.perf_counter() - self.start
         lines = [
-            "## Wall time of this call (stages reused from an earlier call take ~0 s)",
+            "## Wall time of this call (a stage reused from an earlier call shows only its reload)",
             "",
             "| stage | seconds |",
             "|---|---:|",
         ]
         lines += [f"| {name} | {s:.1f} |" for name, s in self.seconds.items()]
         lines.append(
-            f"| other (setup, figures, report) | {total - sum(self.seconds.values()):.1f} |"
+            f"| between stages (summaries, figures) | {total - sum(self.seconds.values()):.1f} |"
         )
         lines.append(f"| total (imports not included) | {total:.1f} |")
         return "\n".join(lines) + "\n"

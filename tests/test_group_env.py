@@ -138,7 +138,7 @@ def test_perfect_policy_near_maximum_and_3x_random(group_env):
     # The perfect policy only loses the bonus on the step after each change of speaker.
     assert np.all(perfect > 0.7 * best)
     assert np.median(perfect) >= 3.0 * np.median(random)
-    # Scored together (one program, lax.switch per world) = scored alone on the same worlds.
+    # Scored together (one program, a switch per policy) = scored alone on the same worlds.
     alone = evaluate.cumulative_rewards(
         group_env, policies["perfect"], jax.random.PRNGKey(1), runs, steps
     )
