@@ -70,6 +70,9 @@ PAPER_SUCCESS = {
     "reconstruction": "36% (T-RO)",
 }
 PEG_POLICIES = ("latent", "privileged")
+# The representation table's hole-offset probe columns (peg_representation.tip_offset_probe).
+PROBE = "probe/hole_offset_mm"
+PROBE_COLUMNS = ("latent", "proprio_only", "depth_pixels", "mean")
 STAGES = ("collect", "pretrain", "ppo", "evaluate")
 
 
@@ -500,6 +503,7 @@ def representation_rows(representations: dict[str, Path]) -> list[dict]:
         finished = json.loads((path / "finished.json").read_text())
         row = {"representation": name, "best_epoch": meta["epoch"]}
         row.update({k: meta.get(f"val/{k}") for k in keys})
+        row.update({k: v for k, v in meta.items() if k.startswith("probe/")})
         row["train_seconds"] = finished["train_seconds"]
         rows.append(row)
     return rows
@@ -514,15 +518,19 @@ def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalCon
         "## Representations (held-out episodes, best validation epoch)",
         "",
         "| representation | epoch | contact AUROC | pairing acc. | next-pose MSE | flow EPE (px)"
-        " | zero-flow EPE | input MSE (reconstruction) | train s |",
-        "|---|---:|---:|---:|---:|---:|---:|---|---:|",
+        " | zero-flow EPE | hole-offset probe, mm: z+proprio / proprio / depth px+proprio / mean"
+        " | input MSE (reconstruction) | train s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|",
     ]
     for r in rep_rows:
         recon = [f"{m} {r[f'recon_{m}_mse']:.4f}" for m in MODALITIES if r.get(f"recon_{m}_mse")]
+        probe = "-"
+        if r.get(f"{PROBE}/latent") is not None:
+            probe = " / ".join(f"{r[f'{PROBE}/{k}']:.1f}" for k in PROBE_COLUMNS)
         lines.append(
             f"| {r['representation']} | {r['best_epoch']} | {_fmt(r['contact_auroc'])} | "
             f"{_fmt(r['pairing_accuracy'])} | {_fmt(r['ee_mse'], 4)} | {_fmt(r['flow_epe'])} | "
-            f"{_fmt(r['flow_epe_zero_baseline'])} | {', '.join(recon) or '-'} | "
+            f"{_fmt(r['flow_epe_zero_baseline'])} | {probe} | {', '.join(recon) or '-'} | "
             f"{r['train_seconds']:.0f} |"
         )
     lines += [

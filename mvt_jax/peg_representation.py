@@ -154,6 +154,100 @@ def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: in
     return metrics
 
 
+def make_encode(model: MultimodalModel):
+    """(params, data, index [B]) -> posterior means z [B, latent], jitted."""
+
+    @jax.jit
+    def encode(params, data, index):
+        batch = _device_batch(data, index)
+        return model.apply({"params": params}, batch, None, method=type(model).encode)[1]
+
+    return encode
+
+
+def _ridge_fit(x: np.ndarray, y: np.ndarray, ridge: float):
+    """A predictor x -> y: ridge regression on standardised inputs (ridge scaled by samples)."""
+    mean_x, mean_y, scale = x.mean(0), y.mean(0), x.std(0) + 1e-6
+    a = (x - mean_x) / scale
+    weights = np.linalg.solve(a.T @ a + ridge * len(a) * np.eye(a.shape[1]), a.T @ (y - mean_y))
+    return lambda x_new: ((x_new - mean_x) / scale) @ weights + mean_y
+
+
+def _rmse(predicted: np.ndarray, y: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(np.square(predicted - y), axis=-1))))
+
+
+def ridge_probe(
+    x_fit: np.ndarray,
+    y_fit: np.ndarray,
+    x_test: np.ndarray,
+    y_test: np.ndarray,
+    ridges: tuple[float, ...] = (1e-6, 1e-4, 1e-2, 1.0),
+) -> tuple[float, float]:
+    """(test RMSE of a linear probe x -> y, test RMSE of predicting the fit set's mean): how
+    much of y a linear read-out of x recovers, beside knowing nothing. The ridge is chosen on
+    the last fifth of the fit set (the test set never picks it), then refitted on all of it."""
+    if len(ridges) > 1:
+        cut = int(0.8 * len(x_fit))
+        errors = [
+            _rmse(_ridge_fit(x_fit[:cut], y_fit[:cut], r)(x_fit[cut:]), y_fit[cut:]) for r in ridges
+        ]
+        ridges = (ridges[int(np.argmin(errors))],)
+    predicted = _ridge_fit(x_fit, y_fit, ridges[0])(x_test)
+    return _rmse(predicted, y_test), _rmse(y_fit.mean(0), y_test)
+
+
+def _pooled_depth(depth: np.ndarray, size: int = 32) -> np.ndarray:
+    """Depth images [N, H, W, 1] mean-pooled to size x size and flattened."""
+    n, h, w = depth.shape[:3]
+    f = h // size
+    return (
+        depth[:, : f * size, : f * size, 0].reshape(n, size, f, size, f).mean((2, 4)).reshape(n, -1)
+    )
+
+
+def tip_offset_probe(model, params, data, batch_size: int, max_fit: int = 8192) -> dict:
+    """Does the latent know where the hole is? Linear probes (mm) of the peg tip's horizontal
+    offset from the hole, the quantity PPO on z + proprio must act on: proprio gives the tip,
+    only the images show the hole. Fitted on training samples, scored on the held-out episodes,
+    from [z, proprio] (what the policy reads), beside proprio alone, the raw depth image (pooled
+    to 32x32) with proprio (what a linear read-out of the pixels already gets), and predicting
+    the mean. Empty for data without the label (the HDF5 recordings)."""
+    if "tip_offset" not in data:
+        return {}
+    encode = make_encode(model)
+    on_device = {k: jnp.asarray(data[k]) for k in (*_KEYS, "unpaired_index")}
+    fit, test = data["train_index"], data["val_index"]
+    if len(fit) > max_fit:
+        fit = np.sort(np.random.default_rng(0).choice(fit, max_fit, replace=False))
+    # Shuffled so the ridge is chosen on samples from many episodes, not the last few.
+    fit = np.random.default_rng(1).permutation(fit)
+
+    def latents(index):
+        batches, mask = padded_batches(index, batch_size)
+        z = np.concatenate([jax.device_get(encode(params, on_device, b)) for b in batches])
+        return z[mask.reshape(-1) > 0]
+
+    offset = data["tip_offset"][:, :2] * 1000.0
+    proprio = data["proprio"]
+    inputs = {
+        "latent": lambda i, z: np.concatenate([z, proprio[i]], axis=1),
+        "proprio_only": lambda i, z: proprio[i],
+        "depth_pixels": lambda i, z: np.concatenate(
+            [_pooled_depth(data["depth"][i]), proprio[i]], axis=1
+        ),
+    }
+    z_fit, z_test = latents(fit), latents(test)
+    out = {}
+    for name, features in inputs.items():
+        rmse, mean = ridge_probe(
+            features(fit, z_fit), offset[fit], features(test, z_test), offset[test]
+        )
+        out[f"probe/hole_offset_mm/{name}"] = rmse
+    out["probe/hole_offset_mm/mean"] = mean
+    return out
+
+
 def train(
     data: dict,
     cfg: RepresentationConfig,
@@ -222,7 +316,13 @@ def train(
         if record["val/loss"] < best:
             best = record["val/loss"]
             save_representation(folder, cfg, state.params, {"epoch": epoch, **record})
-    return load_representation(folder)[1], history
+    _, params, meta = load_representation(folder)
+    probe = tip_offset_probe(model, params, data, cfg.batch_size)
+    if probe:
+        log({"epoch": meta["epoch"], **probe})
+        meta.update(probe)
+        (folder / "model.json").write_text(json.dumps(meta, indent=2))
+    return params, history
 
 
 def save_representation(folder: Path, cfg: RepresentationConfig, params, extra: dict) -> None:

@@ -181,7 +181,10 @@ def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, tmp_path
     cfg = RepresentationConfig(batch_size=8, epochs=2, learning_rate=1e-3)
     records = []
     params, history = train(peg_data, cfg, tmp_path / "rep", log=records.append)
-    assert len(history) == 2 and records == history
+    assert len(history) == 2 and records[:2] == history
+    probe = records[2]  # after training: the hole probe of the kept params, also in model.json
+    for name in ("latent", "proprio_only", "depth_pixels", "mean"):
+        assert np.isfinite(probe[f"probe/hole_offset_mm/{name}"]), name
     last = history[-1]
     for key in (
         "val/loss",
@@ -198,8 +201,26 @@ def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, tmp_path
     best = min(range(2), key=lambda i: history[i]["val/loss"])
     model, loaded, meta = load_representation(tmp_path / "rep")
     assert meta["epoch"] == best
+    assert meta["probe/hole_offset_mm/latent"] == probe["probe/hole_offset_mm/latent"]
     jax.tree.map(np.testing.assert_array_equal, loaded, params)
     np.testing.assert_allclose(auroc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1])), 0.75)
+
+
+def test_ridge_probe_recovers_a_linear_target_and_scores_the_mean_baseline():
+    from mvt_jax.peg_representation import ridge_probe
+
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(400, 6))
+    y = z @ rng.normal(size=(6, 2)) + 3.0
+    rmse, baseline = ridge_probe(z[:300], y[:300], z[300:], y[300:], ridges=(1e-9,))
+    assert rmse < 1e-4
+    expected = np.sqrt(np.mean(np.sum(np.square(y[300:] - y[:300].mean(0)), axis=-1)))
+    np.testing.assert_allclose(baseline, expected, rtol=1e-9)
+    noise = rng.normal(size=(400, 2))  # z says nothing about pure noise: no better than the mean
+    rmse, baseline = ridge_probe(z[:300], noise[:300], z[300:], noise[300:])
+    assert rmse > 0.95 * baseline
+    # The ridge is chosen on the fit set: a grid with an absurd value still recovers y.
+    assert ridge_probe(z[:300], y[:300], z[300:], y[300:], ridges=(1e6, 1e-9))[0] < 1e-4
 
 
 def test_hdf5_loader_reads_the_original_layout_exactly(tmp_path):

@@ -85,6 +85,8 @@ def _collect_chunk(env: PegInsertion, cfg: PegDataConfig, worlds: int):
                 "flow_mask": labels["flow_mask"].astype(jnp.uint8),
                 "contact_next": labels["contact_next"],
                 "ee_next": labels["ee_next"],
+                # Privileged, never a model input: what a linear probe of z is scored against.
+                "tip_offset": state.obs["privileged_state"][:3],
                 "success": nxt.metrics["success"],
                 "scripted": scripted.astype(jnp.float32),
             }
