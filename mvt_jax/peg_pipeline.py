@@ -58,6 +58,9 @@ ABLATIONS: dict[str, Callable] = {
         r, weights=dataclasses.replace(r.weights, paired=0.0, unpaired=0.0)
     ),
     "reconstruction": _model_change(objective="reconstruction"),
+    # Not the papers': the full model plus a 32x32 depth image decoded from z alone, the one
+    # objective that needs the hole in z (MultimodalConfig.scene_depth_size; RESULTS.md).
+    "scene_depth": _model_change(scene_depth_size=32),
 }
 # Simulated square-peg success the papers report for each (REFERENCE.md section A; the T-RO
 # figures come from a third-party summary and are unverified; no-vision: "mostly stuck").

@@ -37,6 +37,7 @@ from mvt_jax.models.multimodal import (
     MultimodalConfig,
     MultimodalModel,
     moving_mask,
+    pooled_depth,
     reconstruction_targets,
     representation_loss,
 )
@@ -110,6 +111,10 @@ def make_evaluate(model: MultimodalModel, loss_fn):
             )["paired_logit"],
             "ee_se": jnp.mean(jnp.square(out["ee_next"] - batch["ee_next"]), axis=-1),
         }
+        if "scene_depth" in out:
+            target = pooled_depth(batch["depth"], model.config.scene_depth_size)
+            error = jnp.square(100.0 * (out["scene_depth"] - target))  # cm^2, as trained
+            result["scene_depth_se"] = jnp.mean(error.reshape(error.shape[0], -1), axis=-1)
         if "flow" in out:
             # Scored on the moving pixels: on the visible ones the static table and hole
             # dominate and predicting zero flow is already near perfect.
@@ -147,6 +152,8 @@ def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: in
             ),
             ee_mse=float(np.mean(out["ee_se"])),
         )
+    if "scene_depth_se" in out:
+        metrics["scene_depth_mse_cm2"] = float(np.mean(out["scene_depth_se"]))
     if "flow_pixels" in out:
         pixels = max(out["flow_pixels"].sum(), 1.0)
         metrics["flow_epe"] = float(out["flow_epe_sum"].sum() / pixels)
@@ -197,15 +204,6 @@ def ridge_probe(
     return _rmse(predicted, y_test), _rmse(y_fit.mean(0), y_test)
 
 
-def _pooled_depth(depth: np.ndarray, size: int = 32) -> np.ndarray:
-    """Depth images [N, H, W, 1] mean-pooled to size x size and flattened."""
-    n, h, w = depth.shape[:3]
-    f = h // size
-    return (
-        depth[:, : f * size, : f * size, 0].reshape(n, size, f, size, f).mean((2, 4)).reshape(n, -1)
-    )
-
-
 def tip_offset_probe(model, params, data, batch_size: int, max_fit: int = 8192) -> dict:
     """Does the latent know where the hole is? Linear probes (mm) of the peg tip's horizontal
     offset from the hole, the quantity PPO on z + proprio must act on: proprio gives the tip,
@@ -234,7 +232,8 @@ def tip_offset_probe(model, params, data, batch_size: int, max_fit: int = 8192) 
         "latent": lambda i, z: np.concatenate([z, proprio[i]], axis=1),
         "proprio_only": lambda i, z: proprio[i],
         "depth_pixels": lambda i, z: np.concatenate(
-            [_pooled_depth(data["depth"][i]), proprio[i]], axis=1
+            [np.asarray(pooled_depth(data["depth"][i], 32)).reshape(len(i), -1), proprio[i]],
+            axis=1,
         ),
     }
     z_fit, z_test = latents(fit), latents(test)

@@ -90,8 +90,9 @@ def test_ft_encoder_is_causal():
         MultimodalConfig(),
         MultimodalConfig(modalities=("depth", "ft", "proprio")),
         MultimodalConfig(fusion="deterministic"),
+        MultimodalConfig(scene_depth_size=16),
     ],
-    ids=["full", "no-rgb", "deterministic"],
+    ids=["full", "no-rgb", "deterministic", "scene-depth"],
 )
 def test_model_outputs_and_ablations(peg_data, cfg):
     model = MultimodalModel(cfg)
@@ -104,10 +105,24 @@ def test_model_outputs_and_ablations(peg_data, cfg):
     loss, metrics = representation_loss(model, LossWeights())(params, batch, jax.random.PRNGKey(3))
     assert np.isfinite(float(loss))
     assert ("loss/kl" in metrics) == (cfg.fusion == "poe")
+    assert ("loss/scene_depth" in metrics) == bool(cfg.scene_depth_size)
+    if cfg.scene_depth_size:
+        assert out["scene_depth"].shape == (3, 16, 16, 1)
     # The frozen encoder (rng None) is deterministic.
     a = model.apply({"params": params}, batch)["z"]
     b = model.apply({"params": params}, batch)["z"]
     np.testing.assert_array_equal(a, b)
+
+
+def test_scene_depth_target_is_the_mean_pooled_depth_and_bad_sizes_are_refused():
+    from mvt_jax.models.multimodal import pooled_depth
+
+    depth = jnp.arange(16.0).reshape(1, 4, 4, 1)
+    np.testing.assert_allclose(pooled_depth(depth, 2)[0, ..., 0], [[2.5, 4.5], [10.5, 12.5]])
+    with pytest.raises(ValueError, match="scene_depth_size"):
+        MultimodalConfig(scene_depth_size=12).validate()
+    with pytest.raises(ValueError, match="scene_depth_size"):
+        MultimodalConfig(scene_depth_size=16, modalities=("rgb", "ft")).validate()
 
 
 def test_representation_learns_on_a_small_batch(peg_data):

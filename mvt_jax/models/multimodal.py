@@ -45,6 +45,10 @@ class MultimodalConfig:
     objective: Literal["self_supervised", "reconstruction"] = "self_supervised"
     action_dim: int = 4
     ft_window: int = 32
+    # Not in the papers (0 = off, their model): a depth image of this size, mean-pooled from the
+    # input, decoded from z alone. Lee et al.'s objectives are all answered by what moves (peg,
+    # wrist) and leave the static scene, the hole, out of z; this one needs it (RESULTS.md).
+    scene_depth_size: int = 0
 
     def validate(self) -> None:
         # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
@@ -59,6 +63,12 @@ class MultimodalConfig:
             "model.objective: self_supervised|reconstruction",
         )
         require(self.ft_window == 32, "the F/T encoder's five stride-2 convs expect 32 readings")
+        if self.scene_depth_size:
+            require(
+                self.scene_depth_size in (8, 16, 32) and "depth" in self.modalities,
+                "model.scene_depth_size: 0 (off), 8, 16 or 32, and needs the depth modality",
+            )
+            require(self.objective == "self_supervised", "scene_depth is a self-supervised head")
 
 
 class ImageEncoder(nn.Module):
@@ -206,6 +216,8 @@ class MultimodalModel(nn.Module):
         self.pairing = nn.Dense(1)
         self.contact = nn.Dense(1)
         self.ee = MLP((64, 32), 4)
+        if cfg.scene_depth_size:
+            self.scene = InputDecoder(cfg.scene_depth_size, ("depth",))
 
     def encode(self, batch, rng, ft=None, proprio=None):
         """-> (z, mean, variance, rgb skips). ft / proprio override the batch's (pairing)."""
@@ -246,6 +258,8 @@ class MultimodalModel(nn.Module):
         }
         if "rgb" in self.config.modalities:
             out["flow"], out["flow_mask_logit"] = self.flow(feature, skips)
+        if self.config.scene_depth_size:
+            out["scene_depth"] = self.scene(z, batch)["depth"]
         if "unpaired_ft" in batch:
             z_u = self.encode(batch, k_unpaired, batch["unpaired_ft"], batch["unpaired_proprio"])[0]
             out["unpaired_logit"] = self.pairing(z_u)[:, 0]
@@ -263,6 +277,7 @@ class LossWeights:
     unpaired: float = 0.5
     ee: float = 1.0
     kl: float = 0.05
+    scene_depth: float = 1.0  # on depth in cm (its MSE in m^2 would be ~1e-4 of the others)
     reconstruction: float = 1.0  # the reconstruction baseline's per-modality input MSE
 
 
@@ -273,6 +288,12 @@ def moving_mask(batch) -> jax.Array:
     """The released code's mask target, 1 where the flow is not zero (visible pixels only)."""
     speed = jnp.linalg.norm(batch["flow"], axis=-1)
     return batch["flow_mask"] * (speed > MOVING_FLOW).astype(jnp.float32)
+
+
+def pooled_depth(depth: jax.Array, size: int) -> jax.Array:
+    """Depth [B, H, W, 1] mean-pooled to [B, size, size, 1] (H and W multiples of size)."""
+    b, h, w, _ = depth.shape
+    return depth.reshape(b, size, h // size, size, w // size, 1).mean((2, 4))
 
 
 def kl_divergence(mean, variance) -> jax.Array:
@@ -320,6 +341,9 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
             epe = jnp.linalg.norm(out["flow"] - batch["flow"], axis=-1)
             terms["flow"] = jnp.sum(epe * visible) / jnp.maximum(jnp.sum(visible), 1.0)
             terms["flow_mask"] = _bce(out["flow_mask_logit"], moving_mask(batch))
+        if "scene_depth" in out:
+            target = pooled_depth(batch["depth"], cfg.scene_depth_size)
+            terms["scene_depth"] = jnp.mean(jnp.square(100.0 * (out["scene_depth"] - target)))
         if cfg.fusion == "poe":
             terms["kl"] = kl_divergence(out["mean"], out["variance"])
         total = sum(getattr(weights, name) * value for name, value in terms.items())
