@@ -40,6 +40,7 @@ from mvt_jax.models.multimodal import (
     pooled_depth,
     reconstruction_targets,
     representation_loss,
+    scene_depth_target,
 )
 from mvt_jax.pretrain import TrainState, make_epoch, padded_batches, shuffled_batches
 
@@ -112,7 +113,7 @@ def make_evaluate(model: MultimodalModel, loss_fn):
             "ee_se": jnp.mean(jnp.square(out["ee_next"] - batch["ee_next"]), axis=-1),
         }
         if "scene_depth" in out:
-            target = pooled_depth(batch["depth"], model.config.scene_depth_size)
+            target = scene_depth_target(batch["depth"], model.config)
             error = jnp.square(100.0 * (out["scene_depth"] - target))  # cm^2, as trained
             result["scene_depth_se"] = jnp.mean(error.reshape(error.shape[0], -1), axis=-1)
         if "flow" in out:

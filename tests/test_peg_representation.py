@@ -115,10 +115,17 @@ def test_model_outputs_and_ablations(peg_data, cfg):
 
 
 def test_scene_depth_target_is_the_mean_pooled_depth_and_bad_sizes_are_refused():
-    from mvt_jax.models.multimodal import pooled_depth
+    from mvt_jax.models.multimodal import pooled_depth, scene_depth_target
 
     depth = jnp.arange(16.0).reshape(1, 4, 4, 1)
     np.testing.assert_allclose(pooled_depth(depth, 2)[0, ..., 0], [[2.5, 4.5], [10.5, 12.5]])
+    # The far background is clipped before pooling: 0.3 m table beside 7 m of nothing.
+    scene = jnp.array([[0.3, 7.0], [0.3, 0.3]]).reshape(1, 2, 2, 1)
+    cfg = MultimodalConfig(scene_depth_size=8, scene_depth_far=0.5)
+    target = scene_depth_target(jnp.tile(scene, (1, 32, 32, 1)), cfg)
+    np.testing.assert_allclose(target, np.full((1, 8, 8, 1), (0.3 * 3 + 0.5) / 4), rtol=1e-6)
+    with pytest.raises(ValueError, match="scene_depth_far"):
+        MultimodalConfig(scene_depth_size=16, scene_depth_far=0.0).validate()
     with pytest.raises(ValueError, match="scene_depth_size"):
         MultimodalConfig(scene_depth_size=12).validate()
     with pytest.raises(ValueError, match="scene_depth_size"):

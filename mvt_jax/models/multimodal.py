@@ -49,6 +49,9 @@ class MultimodalConfig:
     # input, decoded from z alone. Lee et al.'s objectives are all answered by what moves (peg,
     # wrist) and leave the static scene, the hole, out of z; this one needs it (RESULTS.md).
     scene_depth_size: int = 0
+    # Its target is clipped here (m): the background beyond the table is ~7 m away, and where the
+    # wrist occludes it the error would be metres, drowning the hole's 4 cm.
+    scene_depth_far: float = 0.5
 
     def validate(self) -> None:
         # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
@@ -69,6 +72,7 @@ class MultimodalConfig:
                 "model.scene_depth_size: 0 (off), 8, 16 or 32, and needs the depth modality",
             )
             require(self.objective == "self_supervised", "scene_depth is a self-supervised head")
+            require(self.scene_depth_far > 0, "model.scene_depth_far must be > 0 (m)")
 
 
 class ImageEncoder(nn.Module):
@@ -296,6 +300,11 @@ def pooled_depth(depth: jax.Array, size: int) -> jax.Array:
     return depth.reshape(b, size, h // size, size, w // size, 1).mean((2, 4))
 
 
+def scene_depth_target(depth: jax.Array, cfg: MultimodalConfig) -> jax.Array:
+    """What the scene-depth head decodes: depth clipped at scene_depth_far, then mean-pooled."""
+    return pooled_depth(jnp.minimum(depth, cfg.scene_depth_far), cfg.scene_depth_size)
+
+
 def kl_divergence(mean, variance) -> jax.Array:
     """KL(N(mean, variance) || N(0, I)), summed over z, averaged over the batch."""
     kl = 0.5 * (variance + jnp.square(mean) - 1.0 - jnp.log(variance))
@@ -342,7 +351,7 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
             terms["flow"] = jnp.sum(epe * visible) / jnp.maximum(jnp.sum(visible), 1.0)
             terms["flow_mask"] = _bce(out["flow_mask_logit"], moving_mask(batch))
         if "scene_depth" in out:
-            target = pooled_depth(batch["depth"], cfg.scene_depth_size)
+            target = scene_depth_target(batch["depth"], cfg)
             terms["scene_depth"] = jnp.mean(jnp.square(100.0 * (out["scene_depth"] - target)))
         if cfg.fusion == "poe":
             terms["kl"] = kl_divergence(out["mean"], out["variance"])
