@@ -205,17 +205,19 @@ def ridge_probe(
     return _rmse(predicted, y_test), _rmse(y_fit.mean(0), y_test)
 
 
-def tip_offset_probe(model, params, data, batch_size: int, max_fit: int = 8192) -> dict:
+def tip_offset_probe(
+    model, params, data: dict, on_device: dict, batch_size: int, max_fit: int = 8192
+) -> dict:
     """Does the latent know where the hole is? Linear probes (mm) of the peg tip's horizontal
     offset from the hole, the quantity PPO on z + proprio must act on: proprio gives the tip,
     only the images show the hole. Fitted on training samples, scored on the held-out episodes,
     from [z, proprio] (what the policy reads), beside proprio alone, the raw depth image (pooled
     to 32x32) with proprio (what a linear read-out of the pixels already gets), and predicting
-    the mean. Empty for data without the label (the HDF5 recordings)."""
+    the mean. `on_device`: the dataset's arrays already on device (training's). Empty for data
+    without the label (the HDF5 recordings)."""
     if "tip_offset" not in data:
         return {}
     encode = make_encode(model)
-    on_device = {k: jnp.asarray(data[k]) for k in (*_KEYS, "unpaired_index")}
     fit, test = data["train_index"], data["val_index"]
     if len(fit) > max_fit:
         fit = np.sort(np.random.default_rng(0).choice(fit, max_fit, replace=False))
@@ -317,7 +319,7 @@ def train(
             best = record["val/loss"]
             save_representation(folder, cfg, state.params, {"epoch": epoch, **record})
     _, params, meta = load_representation(folder)
-    probe = tip_offset_probe(model, params, data, cfg.batch_size)
+    probe = tip_offset_probe(model, params, data, on_device, cfg.batch_size)
     if probe:
         log({"epoch": meta["epoch"], **probe})
         meta.update(probe)
