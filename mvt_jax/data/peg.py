@@ -29,6 +29,11 @@ from mvt_jax.data import store
 from mvt_jax.data.group import to_uint8
 
 
+# Bumped when the keys of a sample change (2: `tip_offset` added), so shards written before are
+# collected again rather than mixed with new ones.
+SAMPLE_FORMAT = 2
+
+
 @dataclasses.dataclass(frozen=True)
 class PegDataConfig:
     num_episodes: int = 64
@@ -132,6 +137,7 @@ def collect(
     sharding.check_batch(worlds, mesh, "data.parallel_episodes (worlds per chunk)")
     collect_chunk = None
     settings = {
+        "format": SAMPLE_FORMAT,
         "env": config_lib.to_dict(env.config),
         "data": config_lib.to_dict(cfg),
         "seed": seed,
