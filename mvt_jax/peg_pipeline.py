@@ -71,6 +71,7 @@ PAPER_SUCCESS = {
     "deterministic": "24% (T-RO)",
     "no_pairing": "22% (T-RO)",
     "reconstruction": "36% (T-RO)",
+    "scene_depth": "not in the papers",
 }
 PEG_POLICIES = ("latent", "privileged")
 # The representation table's hole-offset probe columns (peg_representation.tip_offset_probe).

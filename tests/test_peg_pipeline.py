@@ -157,6 +157,7 @@ def test_the_ablations_change_only_what_they_name():
         "deterministic": {"model.fusion": "deterministic"},
         "no_pairing": {"weights.paired": 0.0, "weights.unpaired": 0.0},
         "reconstruction": {"model.objective": "reconstruction"},
+        "scene_depth": {"model.scene_depth_size": 32},
     }
     assert (
         set(expected) | {"full"} == set(peg_pipeline.ABLATIONS) == set(peg_pipeline.PAPER_SUCCESS)
@@ -187,6 +188,10 @@ def test_the_report_shows_reconstruction_errors_and_the_paper_beside_each_policy
             **blank,
             "contact_auroc": 0.9,
             "train_seconds": 10.0,
+            **{
+                f"probe/hole_offset_mm/{k}": v
+                for k, v in zip(peg_pipeline.PROBE_COLUMNS, (7.84, 10.0, 1.66, 9.5), strict=True)
+            },
         },
         {
             "representation": "reconstruction",
@@ -200,7 +205,7 @@ def test_the_report_shows_reconstruction_errors_and_the_paper_beside_each_policy
     rate = {"success_at_end": 0.5, "ever_inserted": 0.75, "median_first_success_step": 12.0}
     rows = [{"policy": p, **rate} for p in ("heuristic", "ppo-latent-reconstruction")]
     text = peg_pipeline.markdown_tables(rep_rows, rows, peg_pipeline.PegEvalConfig())
-    assert "| full | 3 | 0.900 | - | - | - | - | - | 10 |" in text
-    assert "| reconstruction | 1 | - | - | - | - | - | rgb 0.0123, ft 0.5000 | 5 |" in text
+    assert "| full | 3 | 0.900 | - | - | - | - | 7.8 / 10.0 / 1.7 / 9.5 | - | 10 |" in text
+    assert "| reconstruction | 1 | - | - | - | - | - | - | rgb 0.0123, ft 0.5000 | 5 |" in text
     assert "| heuristic | 50.0% | 75.0% | 12 | - |" in text
     assert "| ppo-latent-reconstruction | 50.0% | 75.0% | 12 | 36% (T-RO) |" in text

@@ -28,7 +28,6 @@ from mvt_jax.config import require
 from mvt_jax.data import store
 from mvt_jax.data.group import to_uint8
 
-
 # Bumped when the keys of a sample change (2: `tip_offset` added), so shards written before are
 # collected again rather than mixed with new ones.
 SAMPLE_FORMAT = 2
