@@ -74,9 +74,6 @@ PAPER_SUCCESS = {
     "scene_depth": "not in the papers",
 }
 PEG_POLICIES = ("latent", "privileged")
-# The representation table's hole-offset probe columns (peg_representation.tip_offset_probe).
-PROBE = "probe/hole_offset_mm"
-PROBE_COLUMNS = ("latent", "proprio_only", "depth_pixels", "mean")
 STAGES = ("collect", "pretrain", "ppo", "evaluate")
 
 
@@ -507,7 +504,7 @@ def representation_rows(representations: dict[str, Path]) -> list[dict]:
         finished = json.loads((path / "finished.json").read_text())
         row = {"representation": name, "best_epoch": meta["epoch"]}
         row.update({k: meta.get(f"val/{k}") for k in keys})
-        row.update({k: v for k, v in meta.items() if k.startswith("probe/")})
+        row.update({k: v for k, v in meta.items() if k.startswith(rep.PROBE)})
         row["train_seconds"] = finished["train_seconds"]
         rows.append(row)
     return rows
@@ -529,8 +526,8 @@ def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalCon
     for r in rep_rows:
         recon = [f"{m} {r[f'recon_{m}_mse']:.4f}" for m in MODALITIES if r.get(f"recon_{m}_mse")]
         probe = "-"
-        if r.get(f"{PROBE}/latent") is not None:
-            probe = " / ".join(f"{r[f'{PROBE}/{k}']:.1f}" for k in PROBE_COLUMNS)
+        if r.get(f"{rep.PROBE}/latent") is not None:
+            probe = " / ".join(f"{r[f'{rep.PROBE}/{k}']:.1f}" for k in rep.PROBE_COLUMNS)
         lines.append(
             f"| {r['representation']} | {r['best_epoch']} | {_fmt(r['contact_auroc'])} | "
             f"{_fmt(r['pairing_accuracy'])} | {_fmt(r['ee_mse'], 4)} | {_fmt(r['flow_epe'])} | "

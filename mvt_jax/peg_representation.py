@@ -40,7 +40,7 @@ from mvt_jax.models.multimodal import (
     pooled_depth,
     reconstruction_targets,
     representation_loss,
-    scene_depth_target,
+    scene_depth_errors,
 )
 from mvt_jax.pretrain import TrainState, make_epoch, padded_batches, shuffled_batches
 
@@ -113,9 +113,9 @@ def make_evaluate(model: MultimodalModel, loss_fn):
             "ee_se": jnp.mean(jnp.square(out["ee_next"] - batch["ee_next"]), axis=-1),
         }
         if "scene_depth" in out:
-            target = scene_depth_target(batch["depth"], model.config)
-            error = jnp.square(100.0 * (out["scene_depth"] - target))  # cm^2, as trained
-            result["scene_depth_se"] = jnp.mean(error.reshape(error.shape[0], -1), axis=-1)
+            result["scene_depth_se"] = scene_depth_errors(
+                out["scene_depth"], batch["depth"], model.config
+            )
         if "flow" in out:
             # Scored on the moving pixels: on the visible ones the static table and hole
             # dominate and predicting zero flow is already near perfect.
@@ -205,6 +205,11 @@ def ridge_probe(
     return _rmse(predicted, y_test), _rmse(y_fit.mean(0), y_test)
 
 
+# tip_offset_probe's metric keys: f"{PROBE}/{column}", what each probe reads (and the mean).
+PROBE = "probe/hole_offset_mm"
+PROBE_COLUMNS = ("latent", "proprio_only", "depth_pixels", "mean")
+
+
 def tip_offset_probe(
     model, params, data: dict, on_device: dict, batch_size: int, max_fit: int = 8192
 ) -> dict:
@@ -245,8 +250,8 @@ def tip_offset_probe(
         rmse, mean = ridge_probe(
             features(fit, z_fit), offset[fit], features(test, z_test), offset[test]
         )
-        out[f"probe/hole_offset_mm/{name}"] = rmse
-    out["probe/hole_offset_mm/mean"] = mean
+        out[f"{PROBE}/{name}"] = rmse
+    out[f"{PROBE}/mean"] = mean  # the same for every input
     return out
 
 

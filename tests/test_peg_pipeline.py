@@ -190,7 +190,7 @@ def test_the_report_shows_reconstruction_errors_and_the_paper_beside_each_policy
             "train_seconds": 10.0,
             **{
                 f"probe/hole_offset_mm/{k}": v
-                for k, v in zip(peg_pipeline.PROBE_COLUMNS, (7.84, 10.0, 1.66, 9.5), strict=True)
+                for k, v in zip(rep.PROBE_COLUMNS, (7.84, 10.0, 1.66, 9.5), strict=True)
             },
         },
         {

@@ -281,7 +281,7 @@ class LossWeights:
     unpaired: float = 0.5
     ee: float = 1.0
     kl: float = 0.05
-    scene_depth: float = 1.0  # on depth in cm (its MSE in m^2 would be ~1e-4 of the others)
+    scene_depth: float = 1.0  # on its MSE in cm^2 (in m^2 it would be ~1e-4 of the others)
     reconstruction: float = 1.0  # the reconstruction baseline's per-modality input MSE
 
 
@@ -303,6 +303,12 @@ def pooled_depth(depth: jax.Array, size: int) -> jax.Array:
 def scene_depth_target(depth: jax.Array, cfg: MultimodalConfig) -> jax.Array:
     """What the scene-depth head decodes: depth clipped at scene_depth_far, then mean-pooled."""
     return pooled_depth(jnp.minimum(depth, cfg.scene_depth_far), cfg.scene_depth_size)
+
+
+def scene_depth_errors(prediction: jax.Array, depth: jax.Array, cfg: MultimodalConfig):
+    """Per-sample mean squared error [B] of the scene-depth head, in cm^2 (loss and scores)."""
+    error = jnp.square(100.0 * (prediction - scene_depth_target(depth, cfg)))
+    return jnp.mean(error.reshape(error.shape[0], -1), axis=-1)
 
 
 def kl_divergence(mean, variance) -> jax.Array:
@@ -351,8 +357,8 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
             terms["flow"] = jnp.sum(epe * visible) / jnp.maximum(jnp.sum(visible), 1.0)
             terms["flow_mask"] = _bce(out["flow_mask_logit"], moving_mask(batch))
         if "scene_depth" in out:
-            target = scene_depth_target(batch["depth"], cfg)
-            terms["scene_depth"] = jnp.mean(jnp.square(100.0 * (out["scene_depth"] - target)))
+            errors = scene_depth_errors(out["scene_depth"], batch["depth"], cfg)
+            terms["scene_depth"] = jnp.mean(errors)
         if cfg.fusion == "poe":
             terms["kl"] = kl_divergence(out["mean"], out["variance"])
         total = sum(getattr(weights, name) * value for name, value in terms.items())
