@@ -61,6 +61,9 @@ ABLATIONS: dict[str, Callable] = {
     # Not the papers': the full model plus a 32x32 depth image decoded from z alone, the one
     # objective that needs the hole in z (MultimodalConfig.scene_depth_size; RESULTS.md).
     "scene_depth": _model_change(scene_depth_size=32),
+    # Not the papers' either: the full model plus the hindsight insertion-offset head
+    # (MultimodalConfig.insertion_head; RESULTS.md).
+    "insertion": _model_change(insertion_head=True),
 }
 # Simulated square-peg success the papers report for each (REFERENCE.md section A; the T-RO
 # figures come from a third-party summary and are unverified; no-vision: "mostly stuck").
@@ -72,6 +75,7 @@ PAPER_SUCCESS = {
     "no_pairing": "22% (T-RO)",
     "reconstruction": "36% (T-RO)",
     "scene_depth": "not in the papers",
+    "insertion": "not in the papers",
 }
 PEG_POLICIES = ("latent", "privileged")
 STAGES = ("collect", "pretrain", "ppo", "evaluate")
@@ -312,6 +316,8 @@ def representation_panels(history: list[dict]) -> dict[str, list[str]]:
         ],
         "flow EPE on moving px (val)": ["val/flow_epe", "val/flow_epe_zero_baseline"],
         "next-pose MSE (val)": ["val/ee_mse"],
+        "scene depth MSE, cm^2 (val)": ["val/scene_depth_mse_cm2"],
+        "insertion offset RMSE, mm (val)": ["val/insertion_rmse_mm"],
         "input reconstruction MSE (val)": [f"val/recon_{m}_mse" for m in MODALITIES],
     }
 

@@ -40,11 +40,24 @@ from mvt_jax.models.multimodal import (
     pooled_depth,
     reconstruction_targets,
     representation_loss,
+    insertion_errors,
     scene_depth_errors,
 )
 from mvt_jax.pretrain import TrainState, make_epoch, padded_batches, shuffled_batches
 
-_KEYS = ("rgb", "depth", "ft", "proprio", "action", "flow", "flow_mask", "contact_next", "ee_next")
+_KEYS = (
+    "rgb",
+    "depth",
+    "ft",
+    "proprio",
+    "action",
+    "flow",
+    "flow_mask",
+    "contact_next",
+    "ee_next",
+    "insertion_offset",
+    "insertion_mask",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,6 +129,9 @@ def make_evaluate(model: MultimodalModel, loss_fn):
             result["scene_depth_se"] = scene_depth_errors(
                 out["scene_depth"], batch["depth"], model.config
             )
+        if "insertion_offset_cm" in out:
+            result["insertion_se"] = insertion_errors(out["insertion_offset_cm"], batch)
+            result["insertion_mask"] = batch["insertion_mask"]
         if "flow" in out:
             # Scored on the moving pixels: on the visible ones the static table and hole
             # dominate and predicting zero flow is already near perfect.
@@ -155,6 +171,9 @@ def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: in
         )
     if "scene_depth_se" in out:
         metrics["scene_depth_mse_cm2"] = float(np.mean(out["scene_depth_se"]))
+    if "insertion_se" in out:  # RMSE of the 2-D offset, in mm, over episodes that went in
+        cm2 = out["insertion_se"].sum() / max(out["insertion_mask"].sum(), 1.0)
+        metrics["insertion_rmse_mm"] = float(10.0 * np.sqrt(cm2))
     if "flow_pixels" in out:
         pixels = max(out["flow_pixels"].sum(), 1.0)
         metrics["flow_epe"] = float(out["flow_epe_sum"].sum() / pixels)

@@ -9,7 +9,13 @@ import optax
 import pytest
 
 from envs.peg_insertion import PegConfig, PegInsertion
-from mvt_jax.data.peg import PegDataConfig, batch_of, collect, unpaired_partners
+from mvt_jax.data.peg import (
+    PegDataConfig,
+    batch_of,
+    collect,
+    insertion_labels,
+    unpaired_partners,
+)
 from mvt_jax.models.multimodal import (
     LossWeights,
     MultimodalConfig,
@@ -61,6 +67,23 @@ def test_unpaired_partners_are_far_when_possible():
     assert same.shape == (10,)
 
 
+def test_insertion_labels_point_from_each_tip_to_where_its_episode_went_in():
+    episode = np.array([0, 0, 0, 1, 1])
+    success = np.array([0.0, 1.0, 1.0, 0.0, 0.0])  # episode 0 goes in at its second step
+    proprio = np.zeros((5, 8), np.float32)
+    proprio[:, :2] = [[0.01, 0.0], [0.0, 0.02], [0.0, 0.0], [0.3, 0.3], [0.3, 0.3]]
+    ee_next = np.zeros((5, 4), np.float32)
+    ee_next[:, :2] = [[0.0, 0.02], [0.005, 0.001], [0.004, 0.0], [0.3, 0.3], [0.3, 0.3]]
+    offset, mask = insertion_labels(episode, success, proprio, ee_next)
+    # The tip after the first successful step is at (0.005, 0.001): offsets to it from each tip.
+    np.testing.assert_allclose(offset[:3], [[-0.005, 0.001], [0.005, -0.019], [0.005, 0.001]])
+    np.testing.assert_array_equal(mask, [1, 1, 1, 0, 0])
+    np.testing.assert_array_equal(offset[3:], 0.0)
+    # No success signal (the real-robot recordings): every sample masked.
+    offset, mask = insertion_labels(episode, None, proprio, ee_next)
+    assert not mask.any() and not offset.any()
+
+
 def test_product_of_experts_hand_computed():
     means = jnp.array([[[1.0]], [[3.0]]])  # two experts, batch 1, z 1
     variances = jnp.array([[[1.0]], [[0.5]]])
@@ -91,8 +114,9 @@ def test_ft_encoder_is_causal():
         MultimodalConfig(modalities=("depth", "ft", "proprio")),
         MultimodalConfig(fusion="deterministic"),
         MultimodalConfig(scene_depth_size=16),
+        MultimodalConfig(insertion_head=True),
     ],
-    ids=["full", "no-rgb", "deterministic", "scene-depth"],
+    ids=["full", "no-rgb", "deterministic", "scene-depth", "insertion"],
 )
 def test_model_outputs_and_ablations(peg_data, cfg):
     model = MultimodalModel(cfg)
@@ -108,6 +132,9 @@ def test_model_outputs_and_ablations(peg_data, cfg):
     assert ("loss/scene_depth" in metrics) == bool(cfg.scene_depth_size)
     if cfg.scene_depth_size:
         assert out["scene_depth"].shape == (3, 16, 16, 1)
+    assert ("loss/insertion" in metrics) == cfg.insertion_head
+    if cfg.insertion_head:
+        assert out["insertion_offset_cm"].shape == (3, 2)
     # The frozen encoder (rng None) is deterministic.
     a = model.apply({"params": params}, batch)["z"]
     b = model.apply({"params": params}, batch)["z"]

@@ -5,7 +5,9 @@ heuristic (with a per-episode error in where it believes the hole is, so it also
 and spirals, plus action noise) with probability `heuristic_fraction`, else uniform random
 actions. One sample per control step: the observation at t (RGB as uint8, depth, F/T window,
 proprio), the action taken and the labels of the transition t -> t+1 (optical flow and its mask,
-next tip pose, next contact). `unpaired_index` names, for each sample, another sample whose tip
+next tip pose, next contact). `insertion_offset` (not in the papers) is, in hindsight, the
+horizontal offset from the tip to where this episode's peg went in (masked by `insertion_mask`
+in episodes that never did). `unpaired_index` names, for each sample, another sample whose tip
 is at least `unpaired_min_distance` away (the released code's 6 cm rule), for the pairing
 objective. Train and validation are split by episode. Everything is a function of (config, seed).
 """
@@ -169,8 +171,35 @@ def collect(
     return with_partners_and_split(data, cfg, seed)
 
 
+def insertion_labels(episode: np.ndarray, success: np.ndarray | None, proprio, ee_next):
+    """(insertion_offset [N, 2] in m, insertion_mask [N]) for samples in episode order.
+
+    Where an episode's peg first completed the insertion (the tip's xy after the first step
+    whose reward reports success, as the reward itself knows it), minus the tip's xy at each of
+    its samples. It is the robot's own proprioception in hindsight, no simulator state: the
+    heuristic's episodes end in the hole, and this is the one label that makes z say where the
+    hole is (RESULTS.md). Episodes that never succeed, and data without a success signal (the
+    real-robot recordings), are masked out.
+    """
+    offset = np.zeros((len(episode), 2), np.float32)
+    mask = np.zeros(len(episode), np.float32)
+    if success is None:
+        return offset, mask
+    for e in np.unique(episode):
+        rows = np.nonzero(episode == e)[0]
+        hits = rows[success[rows] > 0.5]
+        if len(hits):
+            offset[rows] = ee_next[hits[0], :2] - proprio[rows, :2]
+            mask[rows] = 1.0
+    return offset, mask
+
+
 def with_partners_and_split(data: dict, cfg: PegDataConfig, seed: int) -> dict:
-    """Adds unpaired partners (tips >= cfg.unpaired_min_distance apart) and an episode split."""
+    """Adds unpaired partners (tips >= cfg.unpaired_min_distance apart), the hindsight
+    insertion labels and an episode split."""
+    data["insertion_offset"], data["insertion_mask"] = insertion_labels(
+        data["episode"], data.get("success"), data["proprio"], data["ee_next"]
+    )
     data["unpaired_index"] = unpaired_partners(
         data["proprio"][:, :3], cfg.unpaired_min_distance, cfg.unpaired_candidates, seed
     )
@@ -196,6 +225,8 @@ def batch_of(data: dict, index: np.ndarray) -> dict:
         "flow_mask": data["flow_mask"][index].astype(np.float32),
         "contact_next": data["contact_next"][index],
         "ee_next": data["ee_next"][index],
+        "insertion_offset": data["insertion_offset"][index],
+        "insertion_mask": data["insertion_mask"][index],
         "unpaired_ft": data["ft"][partner],
         "unpaired_proprio": data["proprio"][partner],
     }

@@ -52,6 +52,10 @@ class MultimodalConfig:
     # Its target is clipped here (m): the background beyond the table is ~7 m away, and where the
     # wrist occludes it the error would be metres, drowning the hole's 4 cm.
     scene_depth_far: float = 0.5
+    # Not in the papers (False: their model): a head that predicts from z the horizontal offset
+    # from the tip to where the episode's peg went in (data.peg.insertion_labels, hindsight from
+    # the robot's own proprio and the reward's success signal), so z must locate the hole.
+    insertion_head: bool = False
 
     def validate(self) -> None:
         # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
@@ -73,6 +77,10 @@ class MultimodalConfig:
             )
             require(self.objective == "self_supervised", "scene_depth is a self-supervised head")
             require(self.scene_depth_far > 0, "model.scene_depth_far must be > 0 (m)")
+        require(
+            not self.insertion_head or self.objective == "self_supervised",
+            "insertion_head is a self-supervised head",
+        )
 
 
 class ImageEncoder(nn.Module):
@@ -222,6 +230,8 @@ class MultimodalModel(nn.Module):
         self.ee = MLP((64, 32), 4)
         if cfg.scene_depth_size:
             self.scene = InputDecoder(cfg.scene_depth_size, ("depth",))
+        if cfg.insertion_head:
+            self.insertion = MLP((64, 32), 2)
 
     def encode(self, batch, rng, ft=None, proprio=None):
         """-> (z, mean, variance, rgb skips). ft / proprio override the batch's (pairing)."""
@@ -264,6 +274,8 @@ class MultimodalModel(nn.Module):
             out["flow"], out["flow_mask_logit"] = self.flow(feature, skips)
         if self.config.scene_depth_size:
             out["scene_depth"] = self.scene(z, batch)["depth"]
+        if self.config.insertion_head:
+            out["insertion_offset_cm"] = self.insertion(z)
         if "unpaired_ft" in batch:
             z_u = self.encode(batch, k_unpaired, batch["unpaired_ft"], batch["unpaired_proprio"])[0]
             out["unpaired_logit"] = self.pairing(z_u)[:, 0]
@@ -282,6 +294,7 @@ class LossWeights:
     ee: float = 1.0
     kl: float = 0.05
     scene_depth: float = 1.0  # on its MSE in cm^2 (in m^2 it would be ~1e-4 of the others)
+    insertion: float = 1.0  # on its squared error in cm^2
     reconstruction: float = 1.0  # the reconstruction baseline's per-modality input MSE
 
 
@@ -309,6 +322,12 @@ def scene_depth_errors(prediction: jax.Array, depth: jax.Array, cfg: MultimodalC
     """Per-sample mean squared error [B] of the scene-depth head, in cm^2 (loss and scores)."""
     error = jnp.square(100.0 * (prediction - scene_depth_target(depth, cfg)))
     return jnp.mean(error.reshape(error.shape[0], -1), axis=-1)
+
+
+def insertion_errors(prediction_cm: jax.Array, batch) -> jax.Array:
+    """Per-sample squared error [B] of the insertion head in cm^2 (masked samples count 0)."""
+    error = jnp.sum(jnp.square(prediction_cm - 100.0 * batch["insertion_offset"]), axis=-1)
+    return error * batch["insertion_mask"]
 
 
 def kl_divergence(mean, variance) -> jax.Array:
@@ -359,6 +378,9 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
         if "scene_depth" in out:
             errors = scene_depth_errors(out["scene_depth"], batch["depth"], cfg)
             terms["scene_depth"] = jnp.mean(errors)
+        if "insertion_offset_cm" in out:
+            errors = insertion_errors(out["insertion_offset_cm"], batch)
+            terms["insertion"] = jnp.sum(errors) / jnp.maximum(jnp.sum(batch["insertion_mask"]), 1)
         if cfg.fusion == "poe":
             terms["kl"] = kl_divergence(out["mean"], out["variance"])
         total = sum(getattr(weights, name) * value for name, value in terms.items())
