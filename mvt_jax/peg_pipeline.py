@@ -64,6 +64,8 @@ ABLATIONS: dict[str, Callable] = {
     # Not the papers' either: the full model plus the hindsight insertion-offset head
     # (MultimodalConfig.insertion_head; RESULTS.md).
     "insertion": _model_change(insertion_head=True),
+    # UNREAL's reward prediction added to the full model (MultimodalConfig.reward_head).
+    "reward": _model_change(reward_head=True),
 }
 # Simulated square-peg success the papers report for each (REFERENCE.md section A; the T-RO
 # figures come from a third-party summary and are unverified; no-vision: "mostly stuck").
@@ -76,6 +78,7 @@ PAPER_SUCCESS = {
     "reconstruction": "36% (T-RO)",
     "scene_depth": "not in the papers",
     "insertion": "not in the papers",
+    "reward": "not in the papers",
 }
 PEG_POLICIES = ("latent", "privileged")
 STAGES = ("collect", "pretrain", "ppo", "evaluate")
@@ -318,6 +321,7 @@ def representation_panels(history: list[dict]) -> dict[str, list[str]]:
         "next-pose MSE (val)": ["val/ee_mse"],
         "scene depth MSE, cm^2 (val)": ["val/scene_depth_mse_cm2"],
         "insertion offset RMSE, mm (val)": ["val/insertion_rmse_mm"],
+        "next reward RMSE (val)": ["val/reward_rmse"],
         "input reconstruction MSE (val)": [f"val/recon_{m}_mse" for m in MODALITIES],
     }
 

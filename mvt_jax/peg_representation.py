@@ -57,6 +57,7 @@ _KEYS = (
     "ee_next",
     "insertion_offset",
     "insertion_mask",
+    "reward",  # optional: the real-robot recordings have none
 )
 
 
@@ -79,7 +80,7 @@ class RepresentationConfig:
 def _device_batch(data, index):
     """batch_of on device arrays: gather by index, unpaired partners included."""
     partner = data["unpaired_index"][index]
-    batch = {k: data[k][index] for k in _KEYS}
+    batch = {k: data[k][index] for k in _KEYS if k in data}
     batch["rgb"] = batch["rgb"].astype(jnp.float32) / 255.0
     batch["flow_mask"] = batch["flow_mask"].astype(jnp.float32)
     batch["unpaired_ft"] = data["ft"][partner]
@@ -132,6 +133,8 @@ def make_evaluate(model: MultimodalModel, loss_fn):
         if "insertion_offset_cm" in out:
             result["insertion_se"] = insertion_errors(out["insertion_offset_cm"], batch)
             result["insertion_mask"] = batch["insertion_mask"]
+        if "reward_next" in out:
+            result["reward_se"] = jnp.square(out["reward_next"] - batch["reward"])
         if "flow" in out:
             # Scored on the moving pixels: on the visible ones the static table and hole
             # dominate and predicting zero flow is already near perfect.
@@ -174,6 +177,8 @@ def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: in
     if "insertion_se" in out:  # RMSE of the 2-D offset, in mm, over episodes that went in
         cm2 = out["insertion_se"].sum() / max(out["insertion_mask"].sum(), 1.0)
         metrics["insertion_rmse_mm"] = float(10.0 * np.sqrt(cm2))
+    if "reward_se" in out:
+        metrics["reward_rmse"] = float(np.sqrt(np.mean(out["reward_se"])))
     if "flow_pixels" in out:
         pixels = max(out["flow_pixels"].sum(), 1.0)
         metrics["flow_epe"] = float(out["flow_epe_sum"].sum() / pixels)
@@ -292,10 +297,14 @@ def train(
         size == cfg.model.image_size,
         f"images are {size} px, model.image_size is {cfg.model.image_size}",
     )
+    require(
+        "reward" in data or not cfg.model.reward_head,
+        "model.reward_head needs each transition's reward; this data has none (recordings)",
+    )
     mesh = sharding.data_mesh()  # data parallel over all local devices (one: no-op)
     sharding.check_batch(cfg.batch_size, mesh, "representation.batch_size")
     model = MultimodalModel(cfg.model)
-    on_device = {k: jnp.asarray(data[k]) for k in (*_KEYS, "unpaired_index")}
+    on_device = {k: jnp.asarray(data[k]) for k in (*_KEYS, "unpaired_index") if k in data}
     key = jax.random.PRNGKey(cfg.seed)
     sample = jax.tree.map(jnp.asarray, batch_of(data, train_index[:2]))
     params = model.init(key, sample, key)["params"]

@@ -159,6 +159,7 @@ def test_the_ablations_change_only_what_they_name():
         "reconstruction": {"model.objective": "reconstruction"},
         "scene_depth": {"model.scene_depth_size": 32},
         "insertion": {"model.insertion_head": True},
+        "reward": {"model.reward_head": True},
     }
     assert (
         set(expected) | {"full"} == set(peg_pipeline.ABLATIONS) == set(peg_pipeline.PAPER_SUCCESS)

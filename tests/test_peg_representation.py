@@ -114,9 +114,9 @@ def test_ft_encoder_is_causal():
         MultimodalConfig(modalities=("depth", "ft", "proprio")),
         MultimodalConfig(fusion="deterministic"),
         MultimodalConfig(scene_depth_size=16),
-        MultimodalConfig(insertion_head=True),
+        MultimodalConfig(insertion_head=True, reward_head=True),
     ],
-    ids=["full", "no-rgb", "deterministic", "scene-depth", "insertion"],
+    ids=["full", "no-rgb", "deterministic", "scene-depth", "insertion-reward"],
 )
 def test_model_outputs_and_ablations(peg_data, cfg):
     model = MultimodalModel(cfg)
@@ -134,7 +134,8 @@ def test_model_outputs_and_ablations(peg_data, cfg):
         assert out["scene_depth"].shape == (3, 16, 16, 1)
     assert ("loss/insertion" in metrics) == cfg.insertion_head
     if cfg.insertion_head:
-        assert out["insertion_offset_cm"].shape == (3, 2)
+        assert out["insertion_offset_cm"].shape == (3, 2) and out["reward_next"].shape == (3,)
+        assert "loss/reward" in metrics
     # The frozen encoder (rng None) is deterministic.
     a = model.apply({"params": params}, batch)["z"]
     b = model.apply({"params": params}, batch)["z"]
@@ -317,6 +318,13 @@ def test_hdf5_loader_reads_the_original_layout_exactly(tmp_path):
     params = model.init(jax.random.PRNGKey(0), batch, jax.random.PRNGKey(1))["params"]
     loss, _ = representation_loss(model, LossWeights())(params, batch, jax.random.PRNGKey(2))
     assert np.isfinite(float(loss))
+    # The recordings have no success signal and no reward: no insertion labels, no reward head.
+    assert not data["insertion_mask"].any()
+    from mvt_jax.peg_representation import RepresentationConfig, train
+
+    with_reward = RepresentationConfig(model=MultimodalConfig(reward_head=True), batch_size=2)
+    with pytest.raises(ValueError, match="reward_head needs"):
+        train(data, with_reward, tmp_path / "rep")
     with pytest.raises(ValueError, match="missing fields"):
         with h5py.File(tmp_path / "broken.h5", "w") as f:
             f.create_dataset("image", data=first["image"])

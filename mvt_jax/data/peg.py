@@ -5,7 +5,7 @@ heuristic (with a per-episode error in where it believes the hole is, so it also
 and spirals, plus action noise) with probability `heuristic_fraction`, else uniform random
 actions. One sample per control step: the observation at t (RGB as uint8, depth, F/T window,
 proprio), the action taken and the labels of the transition t -> t+1 (optical flow and its mask,
-next tip pose, next contact). `insertion_offset` (not in the papers) is, in hindsight, the
+next tip pose, next contact, the staged reward). `insertion_offset` (not in the papers) is, in hindsight, the
 horizontal offset from the tip to where this episode's peg went in (masked by `insertion_mask`
 in episodes that never did). `unpaired_index` names, for each sample, another sample whose tip
 is at least `unpaired_min_distance` away (the released code's 6 cm rule), for the pairing
@@ -30,9 +30,9 @@ from mvt_jax.config import require
 from mvt_jax.data import store
 from mvt_jax.data.group import to_uint8
 
-# Bumped when the keys of a sample change (2: `tip_offset` added), so shards written before are
-# collected again rather than mixed with new ones.
-SAMPLE_FORMAT = 2
+# Bumped when the keys of a sample change (2: `tip_offset` added; 3: `reward`), so shards written
+# before are collected again rather than mixed with new ones.
+SAMPLE_FORMAT = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +94,7 @@ def _collect_chunk(env: PegInsertion, cfg: PegDataConfig, worlds: int):
                 # Privileged, never a model input: what a linear probe of z is scored against.
                 "tip_offset": state.obs["privileged_state"][:3],
                 "success": nxt.metrics["success"],
+                "reward": nxt.reward,  # of t -> t+1, the target of the reward-prediction head
                 "scripted": scripted.astype(jnp.float32),
             }
             return nxt, sample
@@ -227,6 +228,7 @@ def batch_of(data: dict, index: np.ndarray) -> dict:
         "ee_next": data["ee_next"][index],
         "insertion_offset": data["insertion_offset"][index],
         "insertion_mask": data["insertion_mask"][index],
+        **({"reward": data["reward"][index]} if "reward" in data else {}),
         "unpaired_ft": data["ft"][partner],
         "unpaired_proprio": data["proprio"][partner],
     }

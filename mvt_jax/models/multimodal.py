@@ -56,6 +56,10 @@ class MultimodalConfig:
     # from the tip to where the episode's peg went in (data.peg.insertion_labels, hindsight from
     # the robot's own proprio and the reward's success signal), so z must locate the hole.
     insertion_head: bool = False
+    # Not in Lee et al.: UNREAL's reward prediction (Jaderberg et al. 2017), the next staged
+    # reward from z and the action. The reward is a function of the tip's offset from the hole,
+    # so this head, too, needs the hole in z; it has a label at every sample.
+    reward_head: bool = False
 
     def validate(self) -> None:
         # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
@@ -78,8 +82,8 @@ class MultimodalConfig:
             require(self.objective == "self_supervised", "scene_depth is a self-supervised head")
             require(self.scene_depth_far > 0, "model.scene_depth_far must be > 0 (m)")
         require(
-            not self.insertion_head or self.objective == "self_supervised",
-            "insertion_head is a self-supervised head",
+            not (self.insertion_head or self.reward_head) or self.objective == "self_supervised",
+            "insertion_head and reward_head are self-supervised heads",
         )
 
 
@@ -232,6 +236,8 @@ class MultimodalModel(nn.Module):
             self.scene = InputDecoder(cfg.scene_depth_size, ("depth",))
         if cfg.insertion_head:
             self.insertion = MLP((64, 32), 2)
+        if cfg.reward_head:
+            self.reward = nn.Dense(1)
 
     def encode(self, batch, rng, ft=None, proprio=None):
         """-> (z, mean, variance, rgb skips). ft / proprio override the batch's (pairing)."""
@@ -276,6 +282,8 @@ class MultimodalModel(nn.Module):
             out["scene_depth"] = self.scene(z, batch)["depth"]
         if self.config.insertion_head:
             out["insertion_offset_cm"] = self.insertion(z)
+        if self.config.reward_head:
+            out["reward_next"] = self.reward(feature)[:, 0]
         if "unpaired_ft" in batch:
             z_u = self.encode(batch, k_unpaired, batch["unpaired_ft"], batch["unpaired_proprio"])[0]
             out["unpaired_logit"] = self.pairing(z_u)[:, 0]
@@ -295,6 +303,7 @@ class LossWeights:
     kl: float = 0.05
     scene_depth: float = 1.0  # on its MSE in cm^2 (in m^2 it would be ~1e-4 of the others)
     insertion: float = 1.0  # on its squared error in cm^2
+    reward: float = 1.0  # on its squared error (staged rewards run 0 to 10)
     reconstruction: float = 1.0  # the reconstruction baseline's per-modality input MSE
 
 
@@ -381,6 +390,8 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
         if "insertion_offset_cm" in out:
             errors = insertion_errors(out["insertion_offset_cm"], batch)
             terms["insertion"] = jnp.sum(errors) / jnp.maximum(jnp.sum(batch["insertion_mask"]), 1)
+        if "reward_next" in out:
+            terms["reward"] = jnp.mean(jnp.square(out["reward_next"] - batch["reward"]))
         if cfg.fusion == "poe":
             terms["kl"] = kl_divergence(out["mean"], out["variance"])
         total = sum(getattr(weights, name) * value for name, value in terms.items())
