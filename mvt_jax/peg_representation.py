@@ -36,11 +36,11 @@ from mvt_jax.models.multimodal import (
     LossWeights,
     MultimodalConfig,
     MultimodalModel,
+    insertion_errors,
     moving_mask,
     pooled_depth,
     reconstruction_targets,
     representation_loss,
-    insertion_errors,
     scene_depth_errors,
 )
 from mvt_jax.pretrain import TrainState, make_epoch, padded_batches, shuffled_batches

@@ -5,11 +5,12 @@ heuristic (with a per-episode error in where it believes the hole is, so it also
 and spirals, plus action noise) with probability `heuristic_fraction`, else uniform random
 actions. One sample per control step: the observation at t (RGB as uint8, depth, F/T window,
 proprio), the action taken and the labels of the transition t -> t+1 (optical flow and its mask,
-next tip pose, next contact, the staged reward). `insertion_offset` (not in the papers) is, in hindsight, the
-horizontal offset from the tip to where this episode's peg went in (masked by `insertion_mask`
-in episodes that never did). `unpaired_index` names, for each sample, another sample whose tip
-is at least `unpaired_min_distance` away (the released code's 6 cm rule), for the pairing
-objective. Train and validation are split by episode. Everything is a function of (config, seed).
+next tip pose, next contact, the staged reward). `insertion_offset` (not in the papers) is, in
+hindsight, the horizontal offset from the tip to where this episode's peg went in (masked by
+`insertion_mask` in episodes that never did). `unpaired_index` names, for each sample, another
+sample whose tip is at least `unpaired_min_distance` away (the released code's 6 cm rule), for
+the pairing objective. Train and validation are split by episode. Everything is a function of
+(config, seed).
 """
 
 from __future__ import annotations
