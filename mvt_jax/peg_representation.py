@@ -175,7 +175,8 @@ def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: in
     if "scene_depth_se" in out:
         metrics["scene_depth_mse_cm2"] = float(np.mean(out["scene_depth_se"]))
     if "insertion_se" in out:  # RMSE of the 2-D offset, in mm, over episodes that went in
-        cm2 = out["insertion_se"].sum() / max(out["insertion_mask"].sum(), 1.0)
+        labelled = out["insertion_mask"].sum()  # nan when no held-out episode went in
+        cm2 = out["insertion_se"].sum() / labelled if labelled else np.nan
         metrics["insertion_rmse_mm"] = float(10.0 * np.sqrt(cm2))
     if "reward_se" in out:
         metrics["reward_rmse"] = float(np.sqrt(np.mean(out["reward_se"])))
