@@ -2,6 +2,7 @@
 
   python benchmarks/peg_privileged_ppo.py --timesteps 300000 --envs 64      # ~16 min on 2 CPU cores
   python benchmarks/peg_privileged_ppo.py --timesteps 640 --envs 4 --evals 0 --worlds 2 --steps 5
+  python benchmarks/peg_privileged_ppo.py --hole-error 4     # the hole known to ~4 mm, not exactly
 
 brax PPO (mvt_jax.policy.ppo, the pipeline's trainer, peg PPO defaults: 100-step episodes,
 discount 0.97) on `privileged_state` with images off, then the trained policy and the scripted
@@ -9,6 +10,10 @@ heuristic scored together on the same `--worlds` episodes of `--steps` control s
 (peg_pipeline.success_rates). Reports training time (compile included), brax's evaluation reward
 curve and each policy's fraction inserted at the last step, ever inserted, and median first-
 success step. The upper bound the latent policies of the pipeline are compared against.
+
+`--hole-error MM` blurs that bound the way an imperfect representation would: each world's
+policy (and the heuristic, for comparison) sees the hole displaced by a fixed Gaussian error of
+that std per axis, so the run says how well a latent must know the hole for PPO to insert.
 """
 
 from __future__ import annotations
@@ -20,12 +25,38 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State, Wrapper
 from timing import header, write_json
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
 from mvt_jax import peg_pipeline
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation
+
+
+class HoleBelief(Wrapper):
+    """`privileged_state`'s tip-to-hole offset seen through a per-world error of `std` metres
+    (drawn at reset, kept in info); the reward and success still use the true hole."""
+
+    def __init__(self, env, std: float):
+        super().__init__(env)
+        self.std = std
+
+    def _blur(self, state: State) -> State:
+        error = jnp.concatenate([state.info["belief_error"], jnp.zeros(6)])
+        obs = {**state.obs, "privileged_state": state.obs["privileged_state"] + error}
+        return state.replace(obs=obs)
+
+    def reset(self, rng: jax.Array) -> State:
+        k_env, k_error = jax.random.split(rng)
+        state = self.env.reset(k_env)
+        state.info["belief_error"] = self.std * jax.random.normal(k_error, (2,))
+        return self._blur(state)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self._blur(self.env.step(state, action))  # the env observes afresh each step
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,12 +73,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--worlds", type=int, default=64, help="evaluation episodes")
     parser.add_argument("--steps", type=int, default=100, help="control steps per episode")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--hole-error", type=float, default=0.0, help="mm, std of each world's hole belief error"
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     head = header("peg_privileged_ppo", **{k: v for k, v in vars(args).items() if k != "json"})
     print(json.dumps(head), flush=True)
 
     env = PegInsertion(PegConfig(peg_shape=args.shape, image_size=0))
+    if args.hole_error < 0:
+        parser.error("--hole-error must be >= 0 (mm)")
+    if args.hole_error > 0:
+        env = HoleBelief(env, args.hole_error / 1000.0)
     wrapped = PolicyObservation(env, "privileged")
     cfg = peg_pipeline.peg_ppo_config(
         observation="privileged",

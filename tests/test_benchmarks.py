@@ -110,6 +110,7 @@ def test_peg_privileged_ppo_trains_and_scores_beside_the_heuristic(tmp_path):
     result = _run(
         "peg_privileged_ppo.py",
         *("--timesteps", "640", "--envs", "4", "--evals", "0", "--worlds", "2", "--steps", "5"),
+        *("--hole-error", "2"),  # the blurred bound: the same run through HoleBelief
         tmp_path=tmp_path,
     )
     ppo_row, heuristic = result["rows"]
