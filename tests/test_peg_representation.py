@@ -84,17 +84,15 @@ def test_insertion_labels_point_from_each_tip_to_where_its_episode_went_in():
     assert not mask.any() and not offset.any()
 
 
-def test_image_encoder_flattens_the_maps_from_flatten_stride():
-    from mvt_jax.models.multimodal import ImageEncoder
+def test_spatial_softmax_finds_the_peak_of_each_map():
+    from mvt_jax.models.multimodal import spatial_softmax
 
-    x = jnp.zeros((2, 64, 64, 1))
-    widths, kernels = (4, 4, 4, 8, 8, 16), (3,) * 6
-    for stride, inputs in ((64, 16), (32, 8 * 2 * 2 + 16), (16, 8 * 4 * 4 + 8 * 2 * 2 + 16)):
-        encoder = ImageEncoder(widths, kernels, 6, flatten_stride=stride)
-        params = encoder.init(jax.random.PRNGKey(0), x)["params"]
-        assert params["out"]["kernel"].shape == (inputs, 6), stride
-    with pytest.raises(ValueError, match="flatten_stride"):
-        MultimodalConfig(flatten_stride=8).validate()
+    maps = jnp.zeros((1, 16, 8, 2)).at[0, 3, 6, 0].set(50.0).at[0, 15, 0, 1].set(50.0)
+    keypoints = spatial_softmax(maps)
+    xs, ys = np.linspace(-1, 1, 8), np.linspace(-1, 1, 16)
+    np.testing.assert_allclose(keypoints[0], [xs[6], ys[3], xs[0], ys[15]], atol=1e-5)
+    # A flat map's keypoint is the image centre.
+    np.testing.assert_allclose(spatial_softmax(jnp.zeros((2, 4, 4, 1))), 0.0, atol=1e-6)
 
 
 def test_product_of_experts_hand_computed():
@@ -127,9 +125,9 @@ def test_ft_encoder_is_causal():
         MultimodalConfig(modalities=("depth", "ft", "proprio")),
         MultimodalConfig(fusion="deterministic"),
         MultimodalConfig(scene_depth_size=16),
-        MultimodalConfig(insertion_head=True, reward_head=True, flatten_stride=16),
+        MultimodalConfig(insertion_head=True, reward_head=True, keypoints=4),
     ],
-    ids=["full", "no-rgb", "deterministic", "scene-depth", "new-heads-flatten16"],
+    ids=["full", "no-rgb", "deterministic", "scene-depth", "new-heads-keypoints"],
 )
 def test_model_outputs_and_ablations(peg_data, cfg):
     model = MultimodalModel(cfg)
