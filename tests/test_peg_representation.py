@@ -84,17 +84,6 @@ def test_insertion_labels_point_from_each_tip_to_where_its_episode_went_in():
     assert not mask.any() and not offset.any()
 
 
-def test_spatial_softmax_finds_the_peak_of_each_map():
-    from mvt_jax.models.multimodal import spatial_softmax
-
-    maps = jnp.zeros((1, 16, 8, 2)).at[0, 3, 6, 0].set(50.0).at[0, 15, 0, 1].set(50.0)
-    keypoints = spatial_softmax(maps)
-    xs, ys = np.linspace(-1, 1, 8), np.linspace(-1, 1, 16)
-    np.testing.assert_allclose(keypoints[0], [xs[6], ys[3], xs[0], ys[15]], atol=1e-5)
-    # A flat map's keypoint is the image centre.
-    np.testing.assert_allclose(spatial_softmax(jnp.zeros((2, 4, 4, 1))), 0.0, atol=1e-6)
-
-
 def test_product_of_experts_hand_computed():
     means = jnp.array([[[1.0]], [[3.0]]])  # two experts, batch 1, z 1
     variances = jnp.array([[[1.0]], [[0.5]]])
@@ -125,9 +114,9 @@ def test_ft_encoder_is_causal():
         MultimodalConfig(modalities=("depth", "ft", "proprio")),
         MultimodalConfig(fusion="deterministic"),
         MultimodalConfig(scene_depth_size=16),
-        MultimodalConfig(insertion_head=True, reward_head=True, keypoints=4),
+        MultimodalConfig(insertion_head=True, reward_head=True),
     ],
-    ids=["full", "no-rgb", "deterministic", "scene-depth", "new-heads-keypoints"],
+    ids=["full", "no-rgb", "deterministic", "scene-depth", "insertion-reward"],
 )
 def test_model_outputs_and_ablations(peg_data, cfg):
     model = MultimodalModel(cfg)

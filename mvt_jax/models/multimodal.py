@@ -60,10 +60,6 @@ class MultimodalConfig:
     # reward from z and the action. The reward is a function of the tip's offset from the hole,
     # so this head, too, needs the hole in z; it has a label at every sample.
     reward_head: bool = False
-    # Not in Lee et al.: spatial-softmax keypoints (Levine et al. 2016) of this many stride-4
-    # maps in each image encoder, beside the stride-64 features. Six stride-2 convolutions down
-    # to 1x1 keep what is there, not where; a keypoint is an image position z can carry.
-    keypoints: int = 0
 
     def validate(self) -> None:
         # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
@@ -77,7 +73,6 @@ class MultimodalConfig:
             self.objective in ("self_supervised", "reconstruction"),
             "model.objective: self_supervised|reconstruction",
         )
-        require(self.keypoints >= 0, "model.keypoints must be >= 0 (0: off)")
         require(self.ft_window == 32, "the F/T encoder's five stride-2 convs expect 32 readings")
         if self.scene_depth_size:
             require(
@@ -92,26 +87,12 @@ class MultimodalConfig:
         )
 
 
-def spatial_softmax(maps: jax.Array) -> jax.Array:
-    """Feature maps [B, H, W, K] -> expected image coordinates [B, 2K] in [-1, 1] (x then y per
-    map) under each map's softmax over pixels: the keypoints of Levine et al.'s visuomotor
-    policies, a position the next layer reads linearly."""
-    b, h, w, k = maps.shape
-    weights = jax.nn.softmax(maps.reshape(b, h * w, k), axis=1).reshape(b, h, w, k)
-    xs, ys = jnp.linspace(-1.0, 1.0, w), jnp.linspace(-1.0, 1.0, h)
-    x = jnp.einsum("bhwk,w->bk", weights, xs)
-    y = jnp.einsum("bhwk,h->bk", weights, ys)
-    return jnp.stack([x, y], axis=-1).reshape(b, 2 * k)
-
-
 class ImageEncoder(nn.Module):
-    """[B, H, W, C] -> (features [B, 2z], skip maps at strides 2 .. 64). With `keypoints` > 0,
-    the spatial-softmax keypoints of that many maps at stride 4 join the deepest features."""
+    """[B, H, W, C] -> (features [B, 2z], skip maps at strides 2 .. 64)."""
 
     features: tuple[int, ...]
     kernels: tuple[int, ...]
     out_dim: int
-    keypoints: int = 0
 
     @nn.compact
     def __call__(self, x):
@@ -120,9 +101,6 @@ class ImageEncoder(nn.Module):
             x = _act(nn.Conv(width, (k, k), strides=2, padding="SAME", name=f"conv{i}")(x))
             skips.append(x)
         x = x.reshape(x.shape[0], -1)
-        if self.keypoints:
-            maps = nn.Conv(self.keypoints, (1, 1), name="keypoint_maps")(skips[1])
-            x = jnp.concatenate([x, spatial_softmax(maps)], axis=-1)
         return nn.Dense(self.out_dim, name="out")(x), skips
 
 
@@ -235,15 +213,11 @@ class MultimodalModel(nn.Module):
         cfg = self.config
         two_z = 2 * cfg.latent_dim
         if "rgb" in cfg.modalities:
-            self.rgb = ImageEncoder(
-                (16, 32, 64, 64, 128, 128), (7, 5, 5, 3, 3, 3), two_z, cfg.keypoints
-            )
+            self.rgb = ImageEncoder((16, 32, 64, 64, 128, 128), (7, 5, 5, 3, 3, 3), two_z)
             if cfg.objective == "self_supervised":  # it reads the RGB skip maps: no RGB, no flow
                 self.flow = FlowDecoder(cfg.image_size)
         if "depth" in cfg.modalities:
-            self.depth = ImageEncoder(
-                (32, 64, 64, 64, 128, 128), (3, 3, 4, 3, 3, 3), two_z, cfg.keypoints
-            )
+            self.depth = ImageEncoder((32, 64, 64, 64, 128, 128), (3, 3, 4, 3, 3, 3), two_z)
         if "ft" in cfg.modalities:
             self.ft = FTEncoder(two_z)
         if "proprio" in cfg.modalities:
