@@ -66,6 +66,8 @@ ABLATIONS: dict[str, Callable] = {
     "insertion": _model_change(insertion_head=True),
     # UNREAL's reward prediction added to the full model (MultimodalConfig.reward_head).
     "reward": _model_change(reward_head=True),
+    # Time-contrastive episode pairing added to the full model (MultimodalConfig.episode_contrast).
+    "episode_contrast": _model_change(episode_contrast=True),
 }
 # Simulated square-peg success the papers report for each (REFERENCE.md section A; the T-RO
 # figures come from a third-party summary and are unverified; no-vision: "mostly stuck").
@@ -79,6 +81,7 @@ PAPER_SUCCESS = {
     "scene_depth": "not in the papers",
     "insertion": "not in the papers",
     "reward": "not in the papers",
+    "episode_contrast": "not in the papers",
 }
 PEG_POLICIES = ("latent", "privileged")
 STAGES = ("collect", "pretrain", "ppo", "evaluate")
@@ -322,6 +325,7 @@ def representation_panels(history: list[dict]) -> dict[str, list[str]]:
         "scene depth MSE, cm^2 (val)": ["val/scene_depth_mse_cm2"],
         "insertion offset RMSE, mm (val)": ["val/insertion_rmse_mm"],
         "next reward RMSE (val)": ["val/reward_rmse"],
+        "episode contrast accuracy (val)": ["val/episode_contrast_accuracy"],
         "input reconstruction MSE (val)": [f"val/recon_{m}_mse" for m in MODALITIES],
     }
 

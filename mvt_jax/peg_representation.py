@@ -36,6 +36,7 @@ from mvt_jax.models.multimodal import (
     LossWeights,
     MultimodalConfig,
     MultimodalModel,
+    episode_contrast_hits,
     insertion_errors,
     moving_mask,
     pooled_depth,
@@ -77,14 +78,20 @@ class RepresentationConfig:
         require(self.epochs >= 1, "representation.epochs must be >= 1")
 
 
-def _device_batch(data, index):
-    """batch_of on device arrays: gather by index, unpaired partners included."""
+def _device_batch(data, index, episode_pairs: bool = False):
+    """batch_of on device arrays: gather by index, unpaired partners included, and with
+    `episode_pairs` each sample's same-episode partner (the episode-contrast head's)."""
     partner = data["unpaired_index"][index]
     batch = {k: data[k][index] for k in _KEYS if k in data}
     batch["rgb"] = batch["rgb"].astype(jnp.float32) / 255.0
     batch["flow_mask"] = batch["flow_mask"].astype(jnp.float32)
     batch["unpaired_ft"] = data["ft"][partner]
     batch["unpaired_proprio"] = data["proprio"][partner]
+    if episode_pairs:
+        same = data["episode_partner_index"][index]
+        batch["episode"] = data["episode"][index]
+        batch["partner"] = {k: data[k][same] for k in ("rgb", "depth", "ft", "proprio")}
+        batch["partner"]["rgb"] = batch["partner"]["rgb"].astype(jnp.float32) / 255.0
     return batch
 
 
@@ -106,7 +113,7 @@ def make_evaluate(model: MultimodalModel, loss_fn):
 
     @jax.jit
     def evaluate(params, data, index):
-        batch = _device_batch(data, index)
+        batch = _device_batch(data, index, model.config.episode_contrast)
         loss = loss_fn(params, batch, jax.random.PRNGKey(0))[0]
         out = model.apply({"params": params}, batch)
         if "recon" in out:  # the reconstruction baseline has none of the other heads
@@ -133,6 +140,8 @@ def make_evaluate(model: MultimodalModel, loss_fn):
         if "insertion_offset_cm" in out:
             result["insertion_se"] = insertion_errors(out["insertion_offset_cm"], batch)
             result["insertion_mask"] = batch["insertion_mask"]
+        if "partner_embedding" in out:
+            result["episode_hit"] = episode_contrast_hits(out, batch)
         if "reward_next" in out:
             result["reward_se"] = jnp.square(out["reward_next"] - batch["reward"])
         if "flow" in out:
@@ -178,6 +187,8 @@ def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: in
         labelled = out["insertion_mask"].sum()  # nan when no held-out episode went in
         cm2 = out["insertion_se"].sum() / labelled if labelled else np.nan
         metrics["insertion_rmse_mm"] = float(10.0 * np.sqrt(cm2))
+    if "episode_hit" in out:  # within each held-out batch, other episodes as the distractors
+        metrics["episode_contrast_accuracy"] = float(np.mean(out["episode_hit"]))
     if "reward_se" in out:
         metrics["reward_rmse"] = float(np.sqrt(np.mean(out["reward_se"])))
     if "flow_pixels" in out:
@@ -305,16 +316,18 @@ def train(
     mesh = sharding.data_mesh()  # data parallel over all local devices (one: no-op)
     sharding.check_batch(cfg.batch_size, mesh, "representation.batch_size")
     model = MultimodalModel(cfg.model)
-    on_device = {k: jnp.asarray(data[k]) for k in (*_KEYS, "unpaired_index") if k in data}
+    pairs = cfg.model.episode_contrast
+    keys = (*_KEYS, "unpaired_index", "episode_partner_index", "episode")
+    on_device = {k: jnp.asarray(data[k]) for k in keys if k in data}
     key = jax.random.PRNGKey(cfg.seed)
-    sample = jax.tree.map(jnp.asarray, batch_of(data, train_index[:2]))
+    sample = jax.tree.map(jnp.asarray, batch_of(data, train_index[:2], pairs))
     params = model.init(key, sample, key)["params"]
     loss_fn = representation_loss(model, cfg.weights)
     optimizer = optax.adam(cfg.learning_rate)
 
     def step(state: TrainState, data, _unused, index):
         rng, step_rng = jax.random.split(state.rng)
-        batch = sharding.split_batch(_device_batch(data, index), mesh)
+        batch = sharding.split_batch(_device_batch(data, index, pairs), mesh)
         grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, batch, step_rng)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         return TrainState(

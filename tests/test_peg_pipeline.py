@@ -160,6 +160,7 @@ def test_the_ablations_change_only_what_they_name():
         "scene_depth": {"model.scene_depth_size": 32},
         "insertion": {"model.insertion_head": True},
         "reward": {"model.reward_head": True},
+        "episode_contrast": {"model.episode_contrast": True},
     }
     assert (
         set(expected) | {"full"} == set(peg_pipeline.ABLATIONS) == set(peg_pipeline.PAPER_SUCCESS)

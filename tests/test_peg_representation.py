@@ -13,6 +13,7 @@ from mvt_jax.data.peg import (
     PegDataConfig,
     batch_of,
     collect,
+    episode_partners,
     insertion_labels,
     unpaired_partners,
 )
@@ -84,6 +85,31 @@ def test_insertion_labels_point_from_each_tip_to_where_its_episode_went_in():
     assert not mask.any() and not offset.any()
 
 
+def test_episode_partners_are_other_steps_of_the_same_episode():
+    episode = np.repeat(np.arange(5), [1, 2, 3, 4, 10])
+    partner = episode_partners(episode, seed=0)
+    np.testing.assert_array_equal(episode[partner], episode)
+    multi = np.bincount(episode)[episode] > 1
+    assert np.all(partner[multi] != np.arange(len(episode))[multi])
+    assert partner[0] == 0  # a one-step episode pairs with itself
+    with pytest.raises(ValueError, match="contiguous"):
+        episode_partners(np.array([0, 1, 0]), seed=0)
+
+
+def test_episode_contrast_masks_the_own_episode_and_scores_hits():
+    from mvt_jax.models.multimodal import episode_contrast_hits, episode_contrast_logits
+
+    unit = jnp.eye(3)
+    out = {"episode_embedding": unit, "partner_embedding": unit[jnp.array([0, 2, 1])]}
+    batch = {"episode": jnp.array([0, 0, 1])}
+    logits = episode_contrast_logits(out, batch, 0.5)
+    # Samples 0 and 1 share an episode: neither is the other's negative.
+    assert logits[0, 1] < -1e8 and logits[1, 0] < -1e8
+    np.testing.assert_allclose(logits[0, 0], 2.0)  # cos 1 / temperature 0.5
+    # Sample 0 finds its partner; 1 and 2 see the other's embedding as their partner's.
+    np.testing.assert_array_equal(episode_contrast_hits(out, batch), [1.0, 0.0, 0.0])
+
+
 def test_product_of_experts_hand_computed():
     means = jnp.array([[[1.0]], [[3.0]]])  # two experts, batch 1, z 1
     variances = jnp.array([[[1.0]], [[0.5]]])
@@ -114,13 +140,13 @@ def test_ft_encoder_is_causal():
         MultimodalConfig(modalities=("depth", "ft", "proprio")),
         MultimodalConfig(fusion="deterministic"),
         MultimodalConfig(scene_depth_size=16),
-        MultimodalConfig(insertion_head=True, reward_head=True),
+        MultimodalConfig(insertion_head=True, reward_head=True, episode_contrast=True),
     ],
-    ids=["full", "no-rgb", "deterministic", "scene-depth", "insertion-reward"],
+    ids=["full", "no-rgb", "deterministic", "scene-depth", "new-heads"],
 )
 def test_model_outputs_and_ablations(peg_data, cfg):
     model = MultimodalModel(cfg)
-    batch = jax.tree.map(jnp.asarray, batch_of(peg_data, np.arange(3)))
+    batch = jax.tree.map(jnp.asarray, batch_of(peg_data, np.arange(3), cfg.episode_contrast))
     params = model.init(jax.random.PRNGKey(0), batch, jax.random.PRNGKey(1))["params"]
     out = model.apply({"params": params}, batch, jax.random.PRNGKey(2))
     assert out["z"].shape == (3, cfg.latent_dim)
@@ -136,6 +162,7 @@ def test_model_outputs_and_ablations(peg_data, cfg):
     if cfg.insertion_head:
         assert out["insertion_offset_cm"].shape == (3, 2) and out["reward_next"].shape == (3,)
         assert "loss/reward" in metrics
+    assert ("loss/episode_contrast" in metrics) == cfg.episode_contrast
     # The frozen encoder (rng None) is deterministic.
     a = model.apply({"params": params}, batch)["z"]
     b = model.apply({"params": params}, batch)["z"]

@@ -196,9 +196,24 @@ def insertion_labels(episode: np.ndarray, success: np.ndarray | None, proprio, e
     return offset, mask
 
 
+def episode_partners(episode: np.ndarray, seed: int) -> np.ndarray:
+    """For each sample, another step of its own episode (itself only in one-step episodes).
+    Episodes must be contiguous runs of samples, as collect and the HDF5 loader write them."""
+    starts, counts = np.unique(episode, return_index=True, return_counts=True)[1:]
+    require(
+        int(counts.sum()) == len(episode) and np.all(np.diff(episode) >= 0),
+        "episode ids must be contiguous and sorted",
+    )
+    first = np.repeat(starts, counts)
+    length = np.repeat(counts, counts)
+    shift = np.random.default_rng(seed).integers(1, np.maximum(length, 2))
+    return (first + (np.arange(len(episode)) - first + shift) % length).astype(np.int32)
+
+
 def with_partners_and_split(data: dict, cfg: PegDataConfig, seed: int) -> dict:
-    """Adds unpaired partners (tips >= cfg.unpaired_min_distance apart), the hindsight
-    insertion labels and an episode split."""
+    """Adds unpaired partners (tips >= cfg.unpaired_min_distance apart), same-episode partners,
+    the hindsight insertion labels and an episode split."""
+    data["episode_partner_index"] = episode_partners(data["episode"], seed)
     data["insertion_offset"], data["insertion_mask"] = insertion_labels(
         data["episode"], data.get("success"), data["proprio"], data["ee_next"]
     )
@@ -214,8 +229,18 @@ def with_partners_and_split(data: dict, cfg: PegDataConfig, seed: int) -> dict:
     return data
 
 
-def batch_of(data: dict, index: np.ndarray) -> dict:
-    """A training batch (floats, unpaired F/T and proprio gathered) for sample indices."""
+def batch_of(data: dict, index: np.ndarray, episode_pairs: bool = False) -> dict:
+    """A training batch (floats, unpaired F/T and proprio gathered) for sample indices; with
+    `episode_pairs`, also each sample's episode id and its same-episode partner's inputs."""
+    batch = _host_batch(data, index)
+    if episode_pairs:
+        batch["episode"] = data["episode"][index]
+        partner = _host_batch(data, data["episode_partner_index"][index])
+        batch["partner"] = {k: partner[k] for k in ("rgb", "depth", "ft", "proprio")}
+    return batch
+
+
+def _host_batch(data: dict, index: np.ndarray) -> dict:
     partner = data["unpaired_index"][index]
     return {
         "rgb": data["rgb"][index].astype(np.float32) / 255.0,

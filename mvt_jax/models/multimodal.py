@@ -60,6 +60,12 @@ class MultimodalConfig:
     # reward from z and the action. The reward is a function of the tip's offset from the hole,
     # so this head, too, needs the hole in z; it has a label at every sample.
     reward_head: bool = False
+    # Not in the papers: time-contrastive episode pairing (InfoNCE, after Sermanet et al.'s
+    # time-contrastive networks): an embedding of z must pick, among the batch, the sample from
+    # the same episode at another moment. Tip, wrist and contact change within an episode; the
+    # hole is what stays, so z must carry it. No reward or simulator label at all.
+    episode_contrast: bool = False
+    contrast_temperature: float = 0.1
 
     def validate(self) -> None:
         # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
@@ -73,6 +79,7 @@ class MultimodalConfig:
             self.objective in ("self_supervised", "reconstruction"),
             "model.objective: self_supervised|reconstruction",
         )
+        require(self.contrast_temperature > 0, "model.contrast_temperature must be > 0")
         require(self.ft_window == 32, "the F/T encoder's five stride-2 convs expect 32 readings")
         if self.scene_depth_size:
             require(
@@ -82,8 +89,9 @@ class MultimodalConfig:
             require(self.objective == "self_supervised", "scene_depth is a self-supervised head")
             require(self.scene_depth_far > 0, "model.scene_depth_far must be > 0 (m)")
         require(
-            not (self.insertion_head or self.reward_head) or self.objective == "self_supervised",
-            "insertion_head and reward_head are self-supervised heads",
+            not (self.insertion_head or self.reward_head or self.episode_contrast)
+            or self.objective == "self_supervised",
+            "insertion_head, reward_head and episode_contrast are self-supervised heads",
         )
 
 
@@ -238,6 +246,8 @@ class MultimodalModel(nn.Module):
             self.insertion = MLP((64, 32), 2)
         if cfg.reward_head:
             self.reward = nn.Dense(1)
+        if cfg.episode_contrast:
+            self.episode_embed = MLP((128,), 64)
 
     def encode(self, batch, rng, ft=None, proprio=None):
         """-> (z, mean, variance, rgb skips). ft / proprio override the batch's (pairing)."""
@@ -284,6 +294,12 @@ class MultimodalModel(nn.Module):
             out["insertion_offset_cm"] = self.insertion(z)
         if self.config.reward_head:
             out["reward_next"] = self.reward(feature)[:, 0]
+        if self.config.episode_contrast:
+            out["episode_embedding"] = _unit(self.episode_embed(z))
+            if "partner" in batch:
+                k_partner = None if rng is None else jax.random.fold_in(k_unpaired, 1)
+                z_p = self.encode(batch["partner"], k_partner)[0]
+                out["partner_embedding"] = _unit(self.episode_embed(z_p))
         if "unpaired_ft" in batch:
             z_u = self.encode(batch, k_unpaired, batch["unpaired_ft"], batch["unpaired_proprio"])[0]
             out["unpaired_logit"] = self.pairing(z_u)[:, 0]
@@ -304,6 +320,7 @@ class LossWeights:
     scene_depth: float = 1.0  # on its MSE in cm^2 (in m^2 it would be ~1e-4 of the others)
     insertion: float = 1.0  # on its squared error in cm^2
     reward: float = 1.0  # on its squared error (staged rewards run 0 to 10)
+    episode_contrast: float = 1.0  # on its InfoNCE cross-entropy
     reconstruction: float = 1.0  # the reconstruction baseline's per-modality input MSE
 
 
@@ -337,6 +354,25 @@ def insertion_errors(prediction_cm: jax.Array, batch) -> jax.Array:
     """Per-sample squared error [B] of the insertion head in cm^2 (masked samples count 0)."""
     error = jnp.sum(jnp.square(prediction_cm - 100.0 * batch["insertion_offset"]), axis=-1)
     return error * batch["insertion_mask"]
+
+
+def _unit(x):
+    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), 1e-6)
+
+
+def episode_contrast_logits(out, batch, temperature: float) -> jax.Array:
+    """[B, B] similarities of each sample's embedding to every partner's; other samples of the
+    sample's own episode are masked (they are not negatives)."""
+    logits = out["episode_embedding"] @ out["partner_embedding"].T / temperature
+    episode = batch["episode"]
+    same = (episode[:, None] == episode[None, :]) & ~jnp.eye(len(episode), dtype=bool)
+    return jnp.where(same, -1e9, logits)
+
+
+def episode_contrast_hits(out, batch) -> jax.Array:
+    """[B] 1 where a sample's most similar partner in the batch is its own."""
+    logits = episode_contrast_logits(out, batch, 1.0)
+    return (jnp.argmax(logits, axis=1) == jnp.arange(logits.shape[0])).astype(jnp.float32)
 
 
 def kl_divergence(mean, variance) -> jax.Array:
@@ -390,6 +426,12 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
         if "insertion_offset_cm" in out:
             errors = insertion_errors(out["insertion_offset_cm"], batch)
             terms["insertion"] = jnp.sum(errors) / jnp.maximum(jnp.sum(batch["insertion_mask"]), 1)
+        if "partner_embedding" in out:
+            logits = episode_contrast_logits(out, batch, cfg.contrast_temperature)
+            labels = jnp.arange(logits.shape[0])
+            terms["episode_contrast"] = jnp.mean(
+                optax.softmax_cross_entropy_with_integer_labels(logits, labels)
+            )
         if "reward_next" in out:
             terms["reward"] = jnp.mean(jnp.square(out["reward_next"] - batch["reward"]))
         if cfg.fusion == "poe":
