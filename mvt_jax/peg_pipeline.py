@@ -69,6 +69,7 @@ ABLATIONS: dict[str, Callable] = {
     # Time-contrastive episode pairing added to the full model (MultimodalConfig.episode_contrast).
     "episode_contrast": _model_change(episode_contrast=True),
 }
+NOT_IN_PAPERS = "not in the papers"  # the `paper` preset trains the others
 # Simulated square-peg success the papers report for each (REFERENCE.md section A; the T-RO
 # figures come from a third-party summary and are unverified; no-vision: "mostly stuck").
 PAPER_SUCCESS = {
@@ -78,10 +79,10 @@ PAPER_SUCCESS = {
     "deterministic": "24% (T-RO)",
     "no_pairing": "22% (T-RO)",
     "reconstruction": "36% (T-RO)",
-    "scene_depth": "not in the papers",
-    "insertion": "not in the papers",
-    "reward": "not in the papers",
-    "episode_contrast": "not in the papers",
+    "scene_depth": NOT_IN_PAPERS,
+    "insertion": NOT_IN_PAPERS,
+    "reward": NOT_IN_PAPERS,
+    "episode_contrast": NOT_IN_PAPERS,
 }
 PEG_POLICIES = ("latent", "privileged")
 STAGES = ("collect", "pretrain", "ppo", "evaluate")
@@ -155,7 +156,8 @@ def _representation(**fields) -> rep.RepresentationConfig:
 
 # The representation trains at ~125 samples/s at 64x64 on 2 CPU cores (RESULTS.md) and the env
 # renders ~300 RGB-D frames/s there, so the CPU presets are small; `gpu` is the issue's scale
-# (>= 100k samples, >= 1M PPO steps per policy) and `paper` the paper's 128 px, every ablation.
+# (>= 100k samples, >= 1M PPO steps per policy) and `paper` the paper's 128 px with the
+# papers' ablations.
 PRESETS = {
     "cpu-smoke": lambda: _preset(
         "cpu-smoke",
@@ -199,7 +201,7 @@ PRESETS = {
         representation=rep.RepresentationConfig(
             model=rep.MultimodalConfig(image_size=128), batch_size=64, epochs=20
         ),
-        representations=tuple(ABLATIONS),
+        representations=tuple(r for r, paper in PAPER_SUCCESS.items() if paper != NOT_IN_PAPERS),
         ppo=peg_ppo_config(
             num_timesteps=2_000_000,
             num_envs=2048,
