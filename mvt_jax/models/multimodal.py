@@ -320,7 +320,9 @@ class LossWeights:
     scene_depth: float = 1.0  # on its MSE in cm^2 (in m^2 it would be ~1e-4 of the others)
     insertion: float = 1.0  # on its squared error in cm^2
     reward: float = 1.0  # on its squared error (staged rewards run 0 to 10)
-    episode_contrast: float = 1.0  # on its InfoNCE cross-entropy
+    # On its InfoNCE cross-entropy. 10, not 1: the hole-offset probe was 3.3 mm at 10 and 5.8 mm
+    # at 1 (the full model's 6.9; RESULTS.md), the other heads' scores about unchanged.
+    episode_contrast: float = 10.0
     reconstruction: float = 1.0  # the reconstruction baseline's per-modality input MSE
 
 
