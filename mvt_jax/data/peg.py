@@ -178,9 +178,9 @@ def insertion_labels(episode: np.ndarray, success: np.ndarray | None, proprio, e
 
     Where an episode's peg first completed the insertion (the tip's xy after the first step
     whose reward reports success, as the reward itself knows it), minus the tip's xy at each of
-    its samples. It is the robot's own proprioception in hindsight, no simulator state: the
-    heuristic's episodes end in the hole, and this is the one label that makes z say where the
-    hole is (RESULTS.md). Episodes that never succeed, and data without a success signal (the
+    its samples. It is the robot's own proprioception in hindsight, no simulator state, and a
+    target only a z that knows the hole can meet (too sparse at CPU sizes, where few episodes go
+    in: RESULTS.md). Episodes that never succeed, and data without a success signal (the
     real-robot recordings), are masked out.
     """
     offset = np.zeros((len(episode), 2), np.float32)
