@@ -58,7 +58,7 @@ ABLATIONS: dict[str, Callable] = {
         r, weights=dataclasses.replace(r.weights, paired=0.0, unpaired=0.0)
     ),
     "reconstruction": _model_change(objective="reconstruction"),
-    # Not the papers': the full model plus a 32x32 depth image decoded from z alone, the one
+    # Not the papers': the full model plus a 32x32 depth image decoded from z alone, an
     # objective that needs the hole in z (MultimodalConfig.scene_depth_size; RESULTS.md).
     "scene_depth": _model_change(scene_depth_size=32),
     # Not the papers' either: the full model plus the hindsight insertion-offset head

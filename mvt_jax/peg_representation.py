@@ -31,7 +31,7 @@ from envs.peg_insertion import PegConfig, PegInsertion
 from mvt_jax import config as config_lib
 from mvt_jax import sharding
 from mvt_jax.config import require
-from mvt_jax.data.peg import PegDataConfig, batch_of, collect
+from mvt_jax.data.peg import BATCH_KEYS, INDEX_KEYS, PegDataConfig, batch_of, collect
 from mvt_jax.models.multimodal import (
     LossWeights,
     MultimodalConfig,
@@ -45,21 +45,6 @@ from mvt_jax.models.multimodal import (
     scene_depth_errors,
 )
 from mvt_jax.pretrain import TrainState, make_epoch, padded_batches, shuffled_batches
-
-_KEYS = (
-    "rgb",
-    "depth",
-    "ft",
-    "proprio",
-    "action",
-    "flow",
-    "flow_mask",
-    "contact_next",
-    "ee_next",
-    "insertion_offset",
-    "insertion_mask",
-    "reward",  # optional: the real-robot recordings have none
-)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,23 +61,6 @@ class RepresentationConfig:
         require(self.learning_rate > 0, "representation.learning_rate must be > 0")
         require(self.batch_size >= 1, "representation.batch_size must be >= 1")
         require(self.epochs >= 1, "representation.epochs must be >= 1")
-
-
-def _device_batch(data, index, episode_pairs: bool = False):
-    """batch_of on device arrays: gather by index, unpaired partners included, and with
-    `episode_pairs` each sample's same-episode partner (the episode-contrast head's)."""
-    partner = data["unpaired_index"][index]
-    batch = {k: data[k][index] for k in _KEYS if k in data}
-    batch["rgb"] = batch["rgb"].astype(jnp.float32) / 255.0
-    batch["flow_mask"] = batch["flow_mask"].astype(jnp.float32)
-    batch["unpaired_ft"] = data["ft"][partner]
-    batch["unpaired_proprio"] = data["proprio"][partner]
-    if episode_pairs:
-        same = data["episode_partner_index"][index]
-        batch["episode"] = data["episode"][index]
-        batch["partner"] = {k: data[k][same] for k in ("rgb", "depth", "ft", "proprio")}
-        batch["partner"]["rgb"] = batch["partner"]["rgb"].astype(jnp.float32) / 255.0
-    return batch
 
 
 def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -113,7 +81,7 @@ def make_evaluate(model: MultimodalModel, loss_fn):
 
     @jax.jit
     def evaluate(params, data, index):
-        batch = _device_batch(data, index, model.config.episode_contrast)
+        batch = batch_of(data, index, model.config.episode_contrast)
         loss = loss_fn(params, batch, jax.random.PRNGKey(0))[0]
         out = model.apply({"params": params}, batch)
         if "recon" in out:  # the reconstruction baseline has none of the other heads
@@ -203,7 +171,7 @@ def make_encode(model: MultimodalModel):
 
     @jax.jit
     def encode(params, data, index):
-        batch = _device_batch(data, index)
+        batch = batch_of(data, index)
         return model.apply({"params": params}, batch, None, method=type(model).encode)[1]
 
     return encode
@@ -317,8 +285,7 @@ def train(
     sharding.check_batch(cfg.batch_size, mesh, "representation.batch_size")
     model = MultimodalModel(cfg.model)
     pairs = cfg.model.episode_contrast
-    keys = (*_KEYS, "unpaired_index", "episode_partner_index", "episode")
-    on_device = {k: jnp.asarray(data[k]) for k in keys if k in data}
+    on_device = {k: jnp.asarray(data[k]) for k in (*BATCH_KEYS, *INDEX_KEYS) if k in data}
     key = jax.random.PRNGKey(cfg.seed)
     sample = jax.tree.map(jnp.asarray, batch_of(data, train_index[:2], pairs))
     params = model.init(key, sample, key)["params"]
@@ -327,7 +294,7 @@ def train(
 
     def step(state: TrainState, data, _unused, index):
         rng, step_rng = jax.random.split(state.rng)
-        batch = sharding.split_batch(_device_batch(data, index, pairs), mesh)
+        batch = sharding.split_batch(batch_of(data, index, pairs), mesh)
         grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, batch, step_rng)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         return TrainState(

@@ -187,12 +187,13 @@ def insertion_labels(episode: np.ndarray, success: np.ndarray | None, proprio, e
     mask = np.zeros(len(episode), np.float32)
     if success is None:
         return offset, mask
-    for e in np.unique(episode):
-        rows = np.nonzero(episode == e)[0]
-        hits = rows[success[rows] > 0.5]
-        if len(hits):
-            offset[rows] = ee_next[hits[0], :2] - proprio[rows, :2]
-            mask[rows] = 1.0
+    hits = np.nonzero(success > 0.5)[0]  # ascending, so each episode's first hit comes first
+    went_in, first = np.unique(episode[hits], return_index=True)
+    row = np.searchsorted(went_in, episode).clip(0, max(len(went_in) - 1, 0))
+    labelled = np.isin(episode, went_in)
+    goal = ee_next[hits[first], :2] if len(hits) else np.zeros((1, 2), np.float32)
+    offset[labelled] = goal[row[labelled]] - proprio[labelled, :2]
+    mask[labelled] = 1.0
     return offset, mask
 
 
@@ -229,32 +230,38 @@ def with_partners_and_split(data: dict, cfg: PegDataConfig, seed: int) -> dict:
     return data
 
 
-def batch_of(data: dict, index: np.ndarray, episode_pairs: bool = False) -> dict:
-    """A training batch (floats, unpaired F/T and proprio gathered) for sample indices; with
-    `episode_pairs`, also each sample's episode id and its same-episode partner's inputs."""
-    batch = _host_batch(data, index)
+# What a training batch gathers per sample (those present: the recordings have no reward).
+BATCH_KEYS = (
+    "rgb",
+    "depth",
+    "ft",
+    "proprio",
+    "action",
+    "flow",
+    "flow_mask",
+    "contact_next",
+    "ee_next",
+    "insertion_offset",
+    "insertion_mask",
+    "reward",
+)
+# What batch_of reads besides them: the partner indices and episode ids.
+INDEX_KEYS = ("unpaired_index", "episode_partner_index", "episode")
+
+
+def batch_of(data: dict, index, episode_pairs: bool = False) -> dict:
+    """A training batch for sample indices: floats, the unpaired partners' F/T and proprio and,
+    with `episode_pairs`, each sample's episode id and its same-episode partner's inputs. The
+    same code gathers from host numpy arrays and, inside jit, from device arrays."""
+    batch = {k: data[k][index] for k in BATCH_KEYS if k in data}
+    batch["rgb"] = batch["rgb"].astype(np.float32) / 255.0
+    batch["flow_mask"] = batch["flow_mask"].astype(np.float32)
+    unpaired = data["unpaired_index"][index]
+    batch["unpaired_ft"] = data["ft"][unpaired]
+    batch["unpaired_proprio"] = data["proprio"][unpaired]
     if episode_pairs:
+        same = data["episode_partner_index"][index]
         batch["episode"] = data["episode"][index]
-        partner = _host_batch(data, data["episode_partner_index"][index])
-        batch["partner"] = {k: partner[k] for k in ("rgb", "depth", "ft", "proprio")}
+        batch["partner"] = {k: data[k][same] for k in ("rgb", "depth", "ft", "proprio")}
+        batch["partner"]["rgb"] = batch["partner"]["rgb"].astype(np.float32) / 255.0
     return batch
-
-
-def _host_batch(data: dict, index: np.ndarray) -> dict:
-    partner = data["unpaired_index"][index]
-    return {
-        "rgb": data["rgb"][index].astype(np.float32) / 255.0,
-        "depth": data["depth"][index],
-        "ft": data["ft"][index],
-        "proprio": data["proprio"][index],
-        "action": data["action"][index],
-        "flow": data["flow"][index],
-        "flow_mask": data["flow_mask"][index].astype(np.float32),
-        "contact_next": data["contact_next"][index],
-        "ee_next": data["ee_next"][index],
-        "insertion_offset": data["insertion_offset"][index],
-        "insertion_mask": data["insertion_mask"][index],
-        **({"reward": data["reward"][index]} if "reward" in data else {}),
-        "unpaired_ft": data["ft"][partner],
-        "unpaired_proprio": data["proprio"][partner],
-    }
