@@ -98,6 +98,19 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(trained, tmp_path):
     assert records[-1]["step"] >= step + more
 
 
+def test_the_adaptive_kl_schedule_moves_the_learning_rate_and_still_learns(tmp_path):
+    """brax's adaptive-KL schedule (with gradient clipping) is wired through: the learning rate
+    it reports leaves its start value, and PPO still solves the trivial task."""
+    cfg = dataclasses.replace(
+        TINY, learning_rate_schedule="adaptive_kl", desired_kl=0.01, max_grad_norm=1.0
+    )
+    records = []
+    ppo.train(TargetEnv(), cfg, tmp_path, seed=0, log=records.append)
+    rates = [r["training/learning_rate"] for r in records if "training/learning_rate" in r]
+    assert rates and not np.allclose(rates, cfg.learning_rate), rates
+    assert records[-1]["eval/episode_reward"] > -2.0, records[-1]
+
+
 def test_bad_ppo_configs_are_refused_before_training():
     with pytest.raises(ValueError, match="ppo.observation"):
         dataclasses.replace(TINY, observation="rgb").validate()
@@ -105,6 +118,10 @@ def test_bad_ppo_configs_are_refused_before_training():
         dataclasses.replace(TINY, num_envs=24).validate()
     with pytest.raises(ValueError, match="num_timesteps"):
         dataclasses.replace(TINY, num_timesteps=0).validate()
+    with pytest.raises(ValueError, match="learning_rate_schedule"):
+        dataclasses.replace(TINY, learning_rate_schedule="cosine").validate()
+    with pytest.raises(ValueError, match="max_grad_norm"):
+        dataclasses.replace(TINY, max_grad_norm=-1.0).validate()
 
 
 def test_policy_observation_refuses_bad_kinds():

@@ -24,6 +24,7 @@ from brax.training.acme import running_statistics
 from brax.training.agents.ppo import checkpoint as ppo_checkpoint
 from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import networks_vision
+from brax.training.agents.ppo import optimizer as ppo_optimizer
 from brax.training.agents.ppo import train as ppo_train
 from tqdm import tqdm
 
@@ -33,6 +34,11 @@ from mvt_jax.config import require
 from mvt_jax.policy.observation import OBSERVATIONS
 
 compat.patch_brax()
+
+LR_SCHEDULES = {
+    "none": ppo_optimizer.LRSchedule.NONE,
+    "adaptive_kl": ppo_optimizer.LRSchedule.ADAPTIVE_KL,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +55,11 @@ class PPOConfig:
     num_minibatches: int = 8
     num_updates_per_batch: int = 4
     learning_rate: float = 1e-3
+    # "adaptive_kl" lets brax scale the learning rate (by 1.5, within [1e-5, 1e-2]) to keep the
+    # policy's KL per update near desired_kl; "none" keeps learning_rate fixed.
+    learning_rate_schedule: str = "none"
+    desired_kl: float = 0.01
+    max_grad_norm: float = 0.0  # > 0 clips the gradient's global norm; 0 does not clip
     entropy_cost: float = 1e-3
     discounting: float = 0.9
     normalize_observations: bool = True
@@ -78,6 +89,13 @@ class PPOConfig:
             require(getattr(self, name) >= 1, f"ppo.{name} must be >= 1, got {getattr(self, name)}")
         require(self.num_evals >= 1, "ppo.num_evals must be >= 1")
         require(self.learning_rate > 0, "ppo.learning_rate must be > 0")
+        require(
+            self.learning_rate_schedule in LR_SCHEDULES,
+            f"ppo.learning_rate_schedule must be one of {list(LR_SCHEDULES)}, "
+            f"got {self.learning_rate_schedule!r}",
+        )
+        require(self.desired_kl > 0, "ppo.desired_kl must be > 0")
+        require(self.max_grad_norm >= 0, "ppo.max_grad_norm must be >= 0 (0: no clipping)")
         require(0 < self.discounting <= 1, "ppo.discounting must be in (0, 1]")
         devices = jax.local_device_count()
         require(
@@ -182,6 +200,9 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
         num_minibatches=cfg.num_minibatches,
         num_updates_per_batch=cfg.num_updates_per_batch,
         learning_rate=cfg.learning_rate,
+        learning_rate_schedule=LR_SCHEDULES[cfg.learning_rate_schedule],
+        desired_kl=cfg.desired_kl,
+        max_grad_norm=cfg.max_grad_norm or None,
         entropy_cost=cfg.entropy_cost,
         discounting=cfg.discounting,
         normalize_observations=cfg.normalize_observations,
