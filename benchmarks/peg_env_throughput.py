@@ -2,6 +2,7 @@
 
   python benchmarks/peg_env_throughput.py                                       # GPU sizes
   python benchmarks/peg_env_throughput.py --worlds 4 --steps 2 --shapes square  # CPU-sized check
+  python benchmarks/peg_env_throughput.py --shapes square --solver 10/5 5/3     # solver trade-off
 
 For each peg shape and number of worlds, one jitted program runs `--steps` control steps (random
 actions; 25 physics steps each, F/T ring buffer, contact flag) in a lax.scan over vmapped worlds:
@@ -10,7 +11,8 @@ caster (plus the flow label the env computes with them). A sum over every observ
 live. Compile time (lower + compile) and run time (median of `--reps` calls) are reported apart.
 
 Peers in the same run, on the same MJCF: C MuJoCo through `mujoco.rollout` on every CPU core
-(open-loop random controls, physics only), and MuJoCo's OpenGL renderer drawing the same camera's
+(open-loop random controls, physics only; hovering without contact, and pressing the peg on a
+wall of the hole), and MuJoCo's OpenGL renderer drawing the same camera's
 RGB and depth (one context, 2 passes per observation, no shadows or multisampling). And MuJoCo
 Playground's own MJX env stepping (JAX impl, state only, random actions, the same scan) at each
 number of worlds: `PandaPickCube` as the issue names it, which needs the Menagerie's Panda meshes
@@ -101,30 +103,52 @@ def playground_physics(env, worlds: int, steps: int, reps: int) -> dict:
     )
 
 
-def c_mujoco_physics(env: PegInsertion, worlds: int, steps: int) -> dict:
+def c_mujoco_physics(env: PegInsertion, worlds: int, steps: int, pressing: bool = False) -> dict:
+    """C MuJoCo's physics steps/s on every core for `worlds` open-loop rollouts of `steps`
+    control steps. Hovering above the hole (no contact, C's cheapest case), or, with
+    `pressing`, with the peg held down on a wall of the hole (4 contacts every step, the cost a
+    contact solve adds; MJX pays for its contacts whether they touch or not)."""
     model = env.mj_model
     nthread = os.cpu_count() or 1
     data = mujoco.MjData(model)
-    data.qpos[:] = [0.0, 0.0, env.config.hole_depth + 0.03 + env.tip_offset, 0.0]
-    data.ctrl[:] = data.qpos
+    if pressing:  # the tip on the wall top 18 mm off the hole's axis, the target 1 cm below it
+        data.qpos[:] = [0.018, 0.0, env.config.hole_depth + env.tip_offset, 0.0]
+        centre = data.qpos - np.array([0.0, 0.0, 0.01, 0.0])
+    else:
+        data.qpos[:] = [0.0, 0.0, env.config.hole_depth + 0.03 + env.tip_offset, 0.0]
+        centre = data.qpos.copy()
     mujoco.mj_forward(model, data)
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     state0 = np.zeros(mujoco.mj_stateSize(model, spec))
     mujoco.mj_getState(model, data, state0, spec)
     nstep = steps * env.config.substeps
     rng = np.random.default_rng(0)
-    ctrl = data.qpos + 0.01 * rng.uniform(-1, 1, (worlds, nstep, model.nu))
+    # +-1 mm when pressing keeps the peg on the wall; +-1 cm around the hover.
+    spread = 0.001 if pressing else 0.01
+    ctrl = centre + spread * rng.uniform(-1, 1, (worlds, nstep, model.nu))
     datas = [mujoco.MjData(model) for _ in range(nthread)]
     args = (model, datas, np.tile(state0, (worlds, 1)), ctrl)
     rollout.rollout(*args)  # warm-up (thread pool, allocation)
     start = time.perf_counter()
     rollout.rollout(*args)
     elapsed = time.perf_counter() - start
+    prefix = "c_pressing" if pressing else "c"
     return {
         "c_threads": nthread,
-        "c_physics_steps_per_s": worlds * nstep / elapsed,
-        "c_control_steps_per_s": worlds * steps / elapsed,
+        f"{prefix}_physics_steps_per_s": worlds * nstep / elapsed,
+        f"{prefix}_control_steps_per_s": worlds * steps / elapsed,
     }
+
+
+def solver_setting(text: str) -> tuple[int, int]:
+    """'ITERATIONS/LS_ITERATIONS' (Newton iterations, line-search iterations) from --solver."""
+    try:
+        iterations, ls = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--solver wants ITERATIONS/LS_ITERATIONS, got {text!r}"
+        ) from None
+    return iterations, ls
 
 
 def opengl_rgbd(env: PegInsertion, size: int, frames: int) -> dict:
@@ -166,8 +190,18 @@ def main(argv: list[str] | None = None) -> int:
         default=["PandaPickCube", "FingerSpin"],
         help="MuJoCo Playground envs measured as peers (none: skip)",
     )
+    parser.add_argument(
+        "--solver",
+        type=solver_setting,
+        nargs="+",
+        default=None,
+        help="Newton ITERATIONS/LS_ITERATIONS settings to compare (default: the env's own); "
+        "C MuJoCo runs each on the same MJCF",
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
+    default = PegConfig()
+    solvers = args.solver or [(default.solver_iterations, default.ls_iterations)]
 
     head = header("peg_env_throughput", image_size=args.image_size, steps=args.steps)
     print(json.dumps(head), flush=True)
@@ -183,22 +217,29 @@ def main(argv: list[str] | None = None) -> int:
             if why:
                 break  # the same reason at every size
     for shape in args.shapes:
-        physics_env = PegInsertion(PegConfig(peg_shape=shape, image_size=0))
-        image_env = PegInsertion(
-            dataclasses.replace(physics_env.config, image_size=args.image_size)
-        )
-        peers = {
-            **c_mujoco_physics(physics_env, args.c_worlds, args.steps),
-            **opengl_rgbd(physics_env, args.image_size, args.opengl_frames),
-        }
-        print(json.dumps({"shape": shape, **peers}), flush=True)
-        for worlds in args.worlds:
-            for images, env in ((False, physics_env), (True, image_env)):
-                row = {"shape": shape, "worlds": worlds, "images": images}
-                row.update(mjx_control_steps(env, worlds, args.steps, args.reps))
-                row.update(peers, peak_memory_bytes=peak_memory_bytes())
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+        for iterations, ls in solvers:
+            physics_env = PegInsertion(
+                PegConfig(
+                    peg_shape=shape, image_size=0, solver_iterations=iterations, ls_iterations=ls
+                )
+            )
+            image_env = PegInsertion(
+                dataclasses.replace(physics_env.config, image_size=args.image_size)
+            )
+            setting = {"shape": shape, "solver_iterations": iterations, "ls_iterations": ls}
+            peers = {
+                **c_mujoco_physics(physics_env, args.c_worlds, args.steps),
+                **c_mujoco_physics(physics_env, args.c_worlds, args.steps, pressing=True),
+                **opengl_rgbd(physics_env, args.image_size, args.opengl_frames),
+            }
+            print(json.dumps({**setting, **peers}), flush=True)
+            for worlds in args.worlds:
+                for images, env in ((False, physics_env), (True, image_env)):
+                    row = {**setting, "worlds": worlds, "images": images}
+                    row.update(mjx_control_steps(env, worlds, args.steps, args.reps))
+                    row.update(peers, peak_memory_bytes=peak_memory_bytes())
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
     write_json(args.json, head, rows)
     return 0
 

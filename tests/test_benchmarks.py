@@ -36,13 +36,15 @@ def test_peg_env_throughput_runs(tmp_path):
         "peg_env_throughput.py",
         *("--worlds", "2", "--steps", "1", "--reps", "1", "--shapes", "square"),
         *("--c-worlds", "4", "--opengl-frames", "2", "--image-size", "16"),
-        *("--playground", "FingerSpin"),
+        *("--playground", "FingerSpin", "--solver", "5/3"),
         tmp_path=tmp_path,
     )
     ours = [row for row in result["rows"] if "shape" in row]
     assert [row["images"] for row in ours] == [False, True]
     for row in ours:
         assert row["control_steps_per_s"] > 0 and row["c_physics_steps_per_s"] > 0
+        assert row["c_pressing_physics_steps_per_s"] > 0
+        assert (row["solver_iterations"], row["ls_iterations"]) == (5, 3)
     # The Playground peer either ran or says why (it is not a test dependency).
     (peer,) = [row for row in result["rows"] if "playground" in row]
     assert peer["playground"] == "FingerSpin"
