@@ -38,7 +38,14 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import rollout  # noqa: E402
-from timing import compile_timed, header, peak_memory_bytes, timed, write_json  # noqa: E402
+from timing import (  # noqa: E402
+    compile_timed,
+    header,
+    peak_memory_bytes,
+    solver_setting,
+    timed,
+    write_json,
+)
 
 from envs.peg_insertion import PegConfig, PegInsertion  # noqa: E402
 
@@ -138,17 +145,6 @@ def c_mujoco_physics(env: PegInsertion, worlds: int, steps: int, pressing: bool 
         f"{prefix}_physics_steps_per_s": worlds * nstep / elapsed,
         f"{prefix}_control_steps_per_s": worlds * steps / elapsed,
     }
-
-
-def solver_setting(text: str) -> tuple[int, int]:
-    """'ITERATIONS/LS_ITERATIONS' (Newton iterations, line-search iterations) from --solver."""
-    try:
-        iterations, ls = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--solver wants ITERATIONS/LS_ITERATIONS, got {text!r}"
-        ) from None
-    return iterations, ls
 
 
 def opengl_rgbd(env: PegInsertion, size: int, frames: int) -> dict:

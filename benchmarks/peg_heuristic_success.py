@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 import jax.numpy as jnp
-from timing import header, write_json
+from timing import header, solver_setting, write_json
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
 from mvt_jax.peg_pipeline import success_rates
@@ -36,16 +36,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--aim-error", type=float, default=0.0)
     parser.add_argument("--seed", type=int, default=123)
+    parser.add_argument(
+        "--solver",
+        type=solver_setting,
+        nargs="+",
+        default=None,
+        help="Newton ITERATIONS/LS_ITERATIONS settings to compare (default: the env's own)",
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     head = header("peg_heuristic_success", worlds=args.worlds, steps=args.steps)
     print(json.dumps(head), flush=True)
+    default = PegConfig()
+    solvers = args.solver or [(default.solver_iterations, default.ls_iterations)]
     rows = []
     for shape in args.shapes:
-        env = PegInsertion(PegConfig(peg_shape=shape, image_size=0))
-        row = {"shape": shape, **success(env, args.worlds, args.steps, args.aim_error, args.seed)}
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+        for iterations, ls in solvers:
+            cfg = PegConfig(
+                peg_shape=shape, image_size=0, solver_iterations=iterations, ls_iterations=ls
+            )
+            row = {"shape": shape, "solver_iterations": iterations, "ls_iterations": ls}
+            row.update(
+                success(PegInsertion(cfg), args.worlds, args.steps, args.aim_error, args.seed)
+            )
+            rows.append(row)
+            print(json.dumps(row), flush=True)
     write_json(args.json, head, rows)
     return 0
 

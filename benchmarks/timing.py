@@ -1,7 +1,8 @@
-"""Shared timing helpers for the benchmark scripts: compile and run time apart, medians, headers."""
+"""Shared helpers for the benchmark scripts: compile and run time apart, medians, headers, args."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import platform
 import statistics
@@ -53,3 +54,14 @@ def write_json(path: Path | None, head: dict, rows: list[dict]) -> None:
     if path:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({**head, "rows": rows}, indent=2))
+
+
+def solver_setting(text: str) -> tuple[int, int]:
+    """'ITERATIONS/LS_ITERATIONS' (Newton iterations, line-search iterations) from --solver."""
+    try:
+        iterations, ls = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--solver wants ITERATIONS/LS_ITERATIONS, got {text!r}"
+        ) from None
+    return iterations, ls
