@@ -194,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
         help="Newton ITERATIONS/LS_ITERATIONS settings to compare (default: the env's own); "
         "C MuJoCo runs each on the same MJCF",
     )
+    parser.add_argument(
+        "--physics-only", action="store_true", help="skip the rows with images (fewer compiles)"
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     default = PegConfig()
@@ -230,7 +233,10 @@ def main(argv: list[str] | None = None) -> int:
             }
             print(json.dumps({**setting, **peers}), flush=True)
             for worlds in args.worlds:
-                for images, env in ((False, physics_env), (True, image_env)):
+                kinds = ((False, physics_env),) + (
+                    () if args.physics_only else ((True, image_env),)
+                )
+                for images, env in kinds:
                     row = {**setting, "worlds": worlds, "images": images}
                     row.update(mjx_control_steps(env, worlds, args.steps, args.reps))
                     row.update(peers, peak_memory_bytes=peak_memory_bytes())
