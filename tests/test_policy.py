@@ -96,6 +96,10 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(trained, tmp_path):
     assert records[0]["step"] == step  # starts where the checkpoint left off
     assert records[0]["eval/episode_reward"] > -2.0  # with the trained policy
     assert records[-1]["step"] >= step + more
+    # The resumed run's checkpoints count on from `step` and leave the first run's in place.
+    assert ppo.latest_checkpoint(tmp_path)[1] == records[-1]["step"]
+    assert (tmp_path / "checkpoints" / path.name).resolve() == path.resolve()
+    assert list((tmp_path / "checkpoints").glob("from-*/[0-9]*"))
 
 
 def test_the_adaptive_kl_schedule_moves_the_learning_rate_and_still_learns(tmp_path):

@@ -135,12 +135,26 @@ def policy_folder(run: Path) -> Path:
     return Path(run) / "policy"
 
 
+def checkpoint_folder(folder: Path, done_steps: int) -> Path:
+    """Where a run that starts after done_steps saves brax's checkpoints (see latest_checkpoint)."""
+    root = Path(folder) / "checkpoints"
+    return root if done_steps == 0 else root / f"from-{done_steps:012d}"
+
+
 def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
-    """(path, step) of the newest complete brax checkpoint under folder/checkpoints."""
+    """(path, step) of the newest complete brax checkpoint under folder/checkpoints.
+
+    brax numbers a run's checkpoints from its own step 0, so a run resumed after N steps saves
+    into checkpoints/from-<N>/ (its steps count from N); left in checkpoints/, it would overwrite
+    the first run's checkpoints under the same numbers.
+    """
+    root = Path(folder) / "checkpoints"
+    roots = [(root, 0)] + [(p, int(p.name.removeprefix("from-"))) for p in root.glob("from-*")]
     found = []
-    for path in (Path(folder) / "checkpoints").glob("[0-9]*"):
-        if (path / "ppo_network_config.json").exists():
-            found.append((int(path.name), path))
+    for base, offset in roots:
+        for path in base.glob("[0-9]*"):
+            if (path / "ppo_network_config.json").exists():
+                found.append((offset + int(path.name), path))
     if not found:
         return None
     step, path = max(found)
@@ -213,7 +227,7 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
         run_evals=cfg.run_evals,
         deterministic_eval=True,
         progress_fn=progress,
-        save_checkpoint_path=str(folder / "checkpoints"),
+        save_checkpoint_path=str(checkpoint_folder(folder, done_steps)),
         restore_checkpoint_path=str(restore) if restore else None,
     )
     bar.close()
