@@ -39,10 +39,10 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import rollout  # noqa: E402
 from timing import (  # noqa: E402
+    add_solver_argument,
     compile_timed,
     header,
     peak_memory_bytes,
-    solver_setting,
     timed,
     write_json,
 )
@@ -186,21 +186,13 @@ def main(argv: list[str] | None = None) -> int:
         default=["PandaPickCube", "FingerSpin"],
         help="MuJoCo Playground envs measured as peers (none: skip)",
     )
-    parser.add_argument(
-        "--solver",
-        type=solver_setting,
-        nargs="+",
-        default=None,
-        help="Newton ITERATIONS/LS_ITERATIONS settings to compare (default: the env's own); "
-        "C MuJoCo runs each on the same MJCF",
-    )
+    default = PegConfig()
+    add_solver_argument(parser, (default.solver_iterations, default.ls_iterations))
     parser.add_argument(
         "--physics-only", action="store_true", help="skip the rows with images (fewer compiles)"
     )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
-    default = PegConfig()
-    solvers = args.solver or [(default.solver_iterations, default.ls_iterations)]
 
     head = header("peg_env_throughput", image_size=args.image_size, steps=args.steps)
     print(json.dumps(head), flush=True)
@@ -216,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
             if why:
                 break  # the same reason at every size
     for shape in args.shapes:
-        for iterations, ls in solvers:
+        for iterations, ls in args.solver:
             physics_env = PegInsertion(
                 PegConfig(
                     peg_shape=shape, image_size=0, solver_iterations=iterations, ls_iterations=ls

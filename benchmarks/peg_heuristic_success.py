@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 import jax.numpy as jnp
-from timing import header, solver_setting, write_json
+from timing import add_solver_argument, header, write_json
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
 from mvt_jax.peg_pipeline import success_rates
@@ -36,22 +36,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--aim-error", type=float, default=0.0)
     parser.add_argument("--seed", type=int, default=123)
-    parser.add_argument(
-        "--solver",
-        type=solver_setting,
-        nargs="+",
-        default=None,
-        help="Newton ITERATIONS/LS_ITERATIONS settings to compare (default: the env's own)",
-    )
+    default = PegConfig()
+    add_solver_argument(parser, (default.solver_iterations, default.ls_iterations))
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     head = header("peg_heuristic_success", worlds=args.worlds, steps=args.steps)
     print(json.dumps(head), flush=True)
-    default = PegConfig()
-    solvers = args.solver or [(default.solver_iterations, default.ls_iterations)]
     rows = []
     for shape in args.shapes:
-        for iterations, ls in solvers:
+        for iterations, ls in args.solver:
             cfg = PegConfig(
                 peg_shape=shape, image_size=0, solver_iterations=iterations, ls_iterations=ls
             )

@@ -65,3 +65,15 @@ def solver_setting(text: str) -> tuple[int, int]:
             f"--solver wants ITERATIONS/LS_ITERATIONS, got {text!r}"
         ) from None
     return iterations, ls
+
+
+def add_solver_argument(parser: argparse.ArgumentParser, default: tuple[int, int]) -> None:
+    """--solver ITER/LS ...: the Newton settings a peg benchmark compares (default: the env's)."""
+    parser.add_argument(
+        "--solver",
+        type=solver_setting,
+        nargs="+",
+        default=[default],
+        help="Newton ITERATIONS/LS_ITERATIONS settings to compare (default: the env's own, "
+        f"{default[0]}/{default[1]})",
+    )

@@ -135,3 +135,14 @@ def from_dict(cls: type[C], data: Mapping[str, Any]) -> C:
         else:
             kwargs[name] = value
     return cls(**kwargs)
+
+
+def as_current(cls: type, data: Any) -> dict[str, Any] | None:
+    """A saved `to_dict` of a `cls` config as `to_dict` would write it today, for comparing a
+    saved config with the one in use: fields added since it was saved take their defaults (a new
+    field's default keeps the old behaviour), so an upgrade does not orphan saved work; a field
+    since removed, or data that is no such config, gives None (a different config)."""
+    try:
+        return to_dict(from_dict(cls, data))
+    except (ValueError, TypeError, AttributeError):
+        return None

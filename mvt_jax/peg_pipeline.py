@@ -472,7 +472,8 @@ def stage_evaluate(
     if path.exists():
         saved = json.loads(path.read_text())
         names = [r["policy"] for r in saved["rows"]]
-        if saved["eval"] == config_lib.to_dict(eval_cfg) and names == [
+        same_settings = config_lib.as_current(type(eval_cfg), saved["eval"])
+        if same_settings == config_lib.to_dict(eval_cfg) and names == [
             "heuristic",
             "random",
             *policies,

@@ -23,16 +23,6 @@ def run_folder(cfg) -> Path:
     return Path("runs") / f"{cfg.task}-{stamp}-{secrets.token_hex(2)}"
 
 
-def _saved_config(path: Path, cls: type) -> dict | None:
-    """A folder's config.json as `to_dict` would write it today: fields added to the config since
-    the folder was made take their defaults (which reproduce the old behaviour), so an upgrade
-    does not orphan a run; a field since removed makes it a different config (None)."""
-    try:
-        return config_lib.to_dict(config_lib.from_dict(cls, json.loads(path.read_text())))
-    except (ValueError, TypeError):
-        return None
-
-
 def open_run(cfg) -> Path:
     """Creates (or reopens, to resume) the run folder and writes config.json.
 
@@ -42,7 +32,7 @@ def open_run(cfg) -> Path:
     folder = run_folder(cfg)
     path = folder / "config.json"
     saved = config_lib.to_dict(cfg)
-    if path.exists() and _saved_config(path, type(cfg)) != saved:
+    if path.exists() and config_lib.as_current(type(cfg), json.loads(path.read_text())) != saved:
         raise ValueError(
             f"{path} holds a different config; resume with the same settings or choose another "
             "--config.run_dir"

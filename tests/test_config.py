@@ -83,3 +83,17 @@ def test_presets_are_valid_and_distinct():
     assert set(configs["paper"].policies) == {"latent", "privileged", "pixels"}
     with pytest.raises(ValueError, match="unknown preset"):
         pipeline.make_config("huge")
+
+
+def test_a_saved_config_is_compared_as_it_would_be_saved_today():
+    """as_current fills fields added since a config was saved with their defaults (envs, data,
+    run folders saved before a new field keep matching) and gives None for anything else."""
+    from envs.peg_insertion import PegConfig
+
+    cfg = PegConfig()
+    saved = config_lib.to_dict(cfg)
+    older = {k: v for k, v in saved.items() if k != "camera_jitter"}
+    assert config_lib.as_current(PegConfig, older) == saved
+    assert config_lib.as_current(PegConfig, {**saved, "camera_jitter": 0.01}) != saved
+    assert config_lib.as_current(PegConfig, {**saved, "removed_field": 1}) is None
+    assert config_lib.as_current(PegConfig, None) is None

@@ -152,7 +152,14 @@ def collect(
         path = None if shard_folder is None else Path(shard_folder) / f"shard-{chunk:05d}"
         if path is not None and store.exists(path):
             arrays, meta = store.load(path)
-            if {k: meta.get(k) for k in settings} == settings and meta.get("chunk") == chunk:
+            same = (
+                meta.get("format") == SAMPLE_FORMAT
+                and meta.get("seed") == seed
+                and meta.get("chunk") == chunk
+                and config_lib.as_current(type(env.config), meta.get("env")) == settings["env"]
+                and config_lib.as_current(type(cfg), meta.get("data")) == settings["data"]
+            )
+            if same:
                 parts.append(arrays)
                 reused += 1
                 continue
