@@ -27,6 +27,7 @@ import numpy as np
 import optax
 from timing import header, write_json
 
+from mvt_jax import sharding
 from mvt_jax.models.multimodal import (
     LossWeights,
     MultimodalConfig,
@@ -58,28 +59,31 @@ def random_batch(batch_size: int, size: int) -> dict[str, np.ndarray]:
     }
 
 
-def time_jax(size: int, batch_size: int, steps: int) -> dict:
+def time_jax(size: int, batch_size: int, steps: int, mesh=None) -> dict:
+    """Our train step's samples/s. With a `mesh` (mvt_jax.sharding) the batch is split over
+    its devices and the parameters replicated, as in training (data parallel)."""
     model = MultimodalModel(MultimodalConfig(image_size=size))
-    batch = jax.tree.map(jnp.asarray, random_batch(batch_size, size))
     key = jax.random.PRNGKey(0)
-    params = model.init(key, batch, key)["params"]
+    host_batch = random_batch(batch_size, size)
+    params = model.init(key, jax.tree.map(jnp.asarray, host_batch), key)["params"]
     loss_fn = representation_loss(model, LossWeights())
     optimizer = optax.adam(1e-3)
 
-    def step(params, opt_state, key):
+    def step(params, opt_state, batch, key):
         key, sub = jax.random.split(key)
         (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, sub)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, key, loss
 
-    opt_state = optimizer.init(params)
+    params, opt_state = sharding.replicate((params, optimizer.init(params)), mesh)
+    batch = sharding.shard_rows(host_batch, mesh) if mesh else jax.device_put(host_batch)
     start = time.perf_counter()
-    compiled = jax.jit(step, donate_argnums=(0, 1)).lower(params, opt_state, key).compile()
+    compiled = jax.jit(step, donate_argnums=(0, 1)).lower(params, opt_state, batch, key).compile()
     compile_s = time.perf_counter() - start
-    params, opt_state, key, loss = jax.block_until_ready(compiled(params, opt_state, key))
+    params, opt_state, key, loss = jax.block_until_ready(compiled(params, opt_state, batch, key))
     start = time.perf_counter()
     for _ in range(steps):
-        params, opt_state, key, loss = compiled(params, opt_state, key)
+        params, opt_state, key, loss = compiled(params, opt_state, batch, key)
     jax.block_until_ready(loss)
     seconds = time.perf_counter() - start
     return {

@@ -1,0 +1,162 @@
+"""Data-parallel scaling from 1 to N devices: pretraining samples/s and PPO env steps/s (issue 9).
+
+  python benchmarks/device_scaling.py [--devices 1 2] [--work pretrain ppo]
+      [--pretrain-batch 256] [--ppo-envs 4096] [--json PATH]
+
+Weak scaling, as a user scales out: each device keeps the same share (`--pretrain-batch` samples
+and `--ppo-envs` environments per device), so N devices should do N times the work per second.
+Each device count runs in its own process that sees only that many devices
+(CUDA_VISIBLE_DEVICES on GPUs; on CPU, XLA's forced host device count, which shares the same
+cores and so only checks that the sharded programs run). The programs are the trainers' own:
+pretraining is peg_pretrain_throughput's train step (the full peg model, Adam) with the batch
+split over a `data` mesh and the parameters replicated (mvt_jax.sharding, as the peg
+representation trains); PPO is ppo_throughput's measurement of brax's training epoch on the
+group task's latent, where brax splits the environments over the local devices.
+speedup = rate(N) / rate(1); efficiency = speedup / N. Goal (issue 9): >= 1.8x on 2 GPUs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RESULT = "RESULT "  # the child's line that carries its measurement
+
+
+def child_env(devices: int, platform: str) -> dict[str, str]:
+    """The environment of a child process that sees `devices` devices."""
+    env = dict(os.environ)
+    if platform == "gpu":
+        visible = env.get("CUDA_VISIBLE_DEVICES")
+        ids = visible.split(",") if visible else [str(i) for i in range(devices)]
+        env["CUDA_VISIBLE_DEVICES"] = ",".join(ids[:devices])
+    else:
+        flags = env.get("XLA_FLAGS", "")
+        env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={devices}".strip()
+        env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
+def run_child(args: list[str], env: dict[str, str]) -> dict:
+    """Runs this script as a child and returns its RESULT line (or the error it died of)."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), *args]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=HERE.parent)
+    for line in reversed(done.stdout.splitlines()):
+        if line.startswith(RESULT):
+            return json.loads(line.removeprefix(RESULT))
+    tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
+    return {"error": f"child exited {done.returncode}: " + " | ".join(tail)}
+
+
+def measure(work: str, args: argparse.Namespace) -> dict:
+    """In the child: one measurement on all devices this process sees."""
+    import jax
+
+    devices = jax.local_device_count()
+    if work == "pretrain":
+        from peg_pretrain_throughput import time_jax
+
+        from mvt_jax import sharding
+
+        batch = args.pretrain_batch * devices
+        result = time_jax(args.image_size, batch, args.steps, mesh=sharding.data_mesh())
+        return {"devices": devices, "batch": batch, "rate": result["samples_per_s"], **result}
+    import ppo_throughput
+
+    envs = args.ppo_envs * devices
+    ppo_args = argparse.Namespace(
+        envs=envs,
+        batch_size=args.ppo_batch * devices,
+        minibatches=args.ppo_minibatches,
+        unroll=args.ppo_unroll,
+        iterations=args.ppo_iterations,
+        eval_envs=args.ppo_eval_envs * devices,
+        episode_length=args.ppo_episode_length,
+        image_size=args.image_size,
+    )
+    result = ppo_throughput.measure("latent", ppo_args)
+    return {"devices": devices, "rate": result["train_env_steps_per_s"], **result}
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--devices", type=int, nargs="+", default=[1, 2])
+    parser.add_argument(
+        "--work", nargs="+", choices=["pretrain", "ppo"], default=["pretrain", "ppo"]
+    )
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--pretrain-batch", type=int, default=256, help="samples per device")
+    parser.add_argument("--steps", type=int, default=50, help="timed pretraining steps")
+    parser.add_argument("--ppo-envs", type=int, default=4096, help="environments per device")
+    parser.add_argument("--ppo-batch", type=int, default=1024, help="PPO minibatch per device")
+    parser.add_argument("--ppo-minibatches", type=int, default=4)
+    parser.add_argument("--ppo-unroll", type=int, default=10)
+    parser.add_argument("--ppo-iterations", type=int, default=4, help="iterations per epoch")
+    parser.add_argument("--ppo-eval-envs", type=int, default=64, help="per device")
+    parser.add_argument("--ppo-episode-length", type=int, default=200)
+    parser.add_argument("--json", type=Path)
+    parser.add_argument("--child", choices=["pretrain", "ppo", "query"], help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if min(args.devices) < 1:
+        parser.error("--devices must be >= 1")
+    if (args.ppo_batch * args.ppo_minibatches) % args.ppo_envs:
+        parser.error("--ppo-batch * --ppo-minibatches must be a multiple of --ppo-envs")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    sys.path.insert(0, str(HERE))  # the children import the other benchmark scripts
+    if args.child == "query":
+        import jax
+
+        print(
+            RESULT + json.dumps({"platform": jax.default_backend(), "devices": jax.device_count()})
+        )
+        return 0
+    if args.child:
+        print(RESULT + json.dumps(measure(args.child, args)), flush=True)
+        return 0
+    # The parent never starts a backend itself: on a GPU it would hold the memory the
+    # children need.
+    forwarded = list(argv if argv is not None else sys.argv[1:])
+    found = run_child(["--child", "query"], dict(os.environ))
+    if "error" in found:
+        print(found["error"], file=sys.stderr)
+        return 1
+    platform = "gpu" if found["platform"] == "gpu" else "cpu"
+    if platform == "gpu" and max(args.devices) > found["devices"]:
+        print(f"asked for {max(args.devices)} devices, {found['devices']} visible", file=sys.stderr)
+        return 2
+    from timing import write_json
+
+    head = {
+        "benchmark": "device_scaling",
+        "platform": platform,
+        "command": "python " + " ".join([sys.argv[0], *forwarded]),
+        "per_device": {"pretrain_batch": args.pretrain_batch, "ppo_envs": args.ppo_envs},
+    }
+    print(json.dumps(head), flush=True)
+    rows = []
+    for work in args.work:
+        base = None
+        for n in sorted(set(args.devices)):
+            row = {"work": work, **run_child([*forwarded, "--child", work], child_env(n, platform))}
+            if "error" not in row:
+                base = base or (row["rate"] if n == 1 else None)
+                if base:
+                    row["speedup"] = row["rate"] / base
+                    row["efficiency"] = row["speedup"] / row["devices"]
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            write_json(args.json, head, rows)  # partial results survive a time limit
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
