@@ -5,7 +5,8 @@
 
 Stages (each a lax.scan of `--frames` frames, compile and run time apart, like
 render_throughput.py): `depth` (nearest distance only), `cast` (nearest hit per pixel: depth
-and segmentation), `render` (cast + normals + shading: RGB, depth, segmentation), `render+flow`
+and segmentation), `cast+normals` (the cast and the hit geom's surface normal, no shading),
+`render` (cast + normals + shading: RGB, depth, segmentation), `render+flow`
 (two renders and the flow).
 """
 
@@ -44,6 +45,15 @@ def stages(renderer: Renderer):
         )
         return jnp.sum(jnp.where(jnp.isinf(t), 0.0, t))
 
+    def normals(poses):  # cast + the winning geom's surface normal, no shading
+        cam_pos = poses.cam_xpos[scene.camera_id]
+        dirs = raycast.rotate(poses.cam_xmat[scene.camera_id], renderer.rays)
+        t, g = raycast.cast(scene.groups, cam_pos, dirs, poses.geom_xpos, poses.geom_xmat)
+        t = jnp.where(g >= 0, t, 0.0)
+        point = cam_pos + t[:, None] * dirs
+        n = raycast.surface_normal(scene, g, point, poses.geom_xpos, poses.geom_xmat)
+        return jnp.sum(n) + jnp.sum(t) + jnp.sum(g).astype(jnp.float32)
+
     def render(poses):
         f = renderer.render(poses)
         return jnp.sum(f.rgb) + jnp.sum(f.depth) + jnp.sum(f.segmentation).astype(jnp.float32)
@@ -54,7 +64,13 @@ def stages(renderer: Renderer):
         flow, mask = renderer.optical_flow(poses, moved, f0, f1)
         return jnp.sum(flow) + jnp.sum(mask).astype(jnp.float32) + jnp.sum(f0.rgb)
 
-    return {"depth": depth_only, "cast": cast, "render": render, "render+flow": render_flow}
+    return {
+        "depth": depth_only,
+        "cast": cast,
+        "cast+normals": normals,
+        "render": render,
+        "render+flow": render_flow,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--frames", type=int, default=10)
     parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--stages", nargs="+", help="a subset of the stages (default: all)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
 
@@ -73,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(head), flush=True)
     rows = []
     for name, fn in stages(renderer).items():
+        if args.stages and name not in args.stages:
+            continue
 
         def loop(data, fn=fn):
             def body(total, i):
