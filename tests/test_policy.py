@@ -126,6 +126,31 @@ def test_bad_ppo_configs_are_refused_before_training():
         dataclasses.replace(TINY, learning_rate_schedule="cosine").validate()
     with pytest.raises(ValueError, match="max_grad_norm"):
         dataclasses.replace(TINY, max_grad_norm=-1.0).validate()
+    with pytest.raises(ValueError, match="ppo.select must be one of"):
+        dataclasses.replace(TINY, select="best").validate()
+    with pytest.raises(ValueError, match="needs brax's evaluations"):
+        dataclasses.replace(TINY, select="best_eval", run_evals=False).validate()
+
+
+def test_the_best_checkpoint_is_the_one_brax_scored_highest(tmp_path):
+    """Steps count across resumed runs (from-<N>/), a record without a checkpoint (the initial
+    evaluation, or a deleted one) is passed over, and a re-evaluated step keeps its later score."""
+    for name in (
+        "000000000010",
+        "from-000000000020/000000000010",
+        "from-000000000020/000000000020",
+    ):
+        (tmp_path / "checkpoints" / name).mkdir(parents=True)
+        (tmp_path / "checkpoints" / name / "ppo_network_config.json").write_text("{}")
+    rewards = [(0, 50.0), (10, 1.0), (20, 9.0), (20, 2.0), (30, 5.0), (40, 4.0)]
+    (tmp_path / "progress.jsonl").write_text(
+        "".join(json.dumps({"step": s, "eval/episode_reward": r}) + "\n" for s, r in rewards)
+    )
+    assert [step for step, _ in ppo.checkpoints(tmp_path)] == [10, 30, 40]
+    path, step, reward = ppo.best_checkpoint(tmp_path)
+    assert (step, reward) == (30, 5.0)
+    assert path == tmp_path / "checkpoints" / "from-000000000020" / "000000000010"
+    assert ppo.latest_checkpoint(tmp_path)[1] == 40
 
 
 def test_policy_observation_refuses_bad_kinds():
@@ -169,6 +194,31 @@ def test_the_latent_observation_is_the_frozen_encoder_of_the_rendered_frame(grou
     np.testing.assert_array_equal(privileged["state"], raw.obs["privileged_state"])
     pixels = PolicyObservation(group_env, "pixels").observe(raw.obs)
     assert set(pixels) == {"pixels/rgb"} and pixels["pixels/rgb"].shape == (*shape, 3)
+
+
+def test_select_best_eval_keeps_the_best_scored_checkpoint(trained, tmp_path):
+    """A finished run with ppo.select=best_eval saves the params of brax's best evaluation, not
+    the last ones (here the progress file ranks the first checkpoint highest)."""
+    folder, _, _ = trained
+    found = ppo.checkpoints(folder)
+    assert len(found) >= 2
+    (tmp_path / "checkpoints").mkdir()
+    for _, path in found:
+        (tmp_path / "checkpoints" / path.name).symlink_to(path)
+    (tmp_path / "progress.jsonl").write_text(
+        "".join(
+            json.dumps({"step": step, "eval/episode_reward": 10.0 if i == 0 else -1.0}) + "\n"
+            for i, (step, _) in enumerate(found)
+        )
+    )
+    cfg = dataclasses.replace(TINY, num_timesteps=found[-1][0], select="best_eval")
+    saved = ppo.train(TargetEnv(), cfg, tmp_path, seed=0)  # nothing left to train
+    selected = json.loads((saved / "policy.json").read_text())["selected"]
+    assert selected["step"] == found[0][0] and selected["eval_reward"] == 10.0
+    first = ppo.ppo_checkpoint.load(found[0][1])
+    kept = ppo.load_policy(saved)[1]
+    for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(kept), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_a_finished_run_without_a_saved_policy_saves_its_last_checkpoint(trained, tmp_path):

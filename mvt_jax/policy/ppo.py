@@ -41,6 +41,9 @@ LR_SCHEDULES = {
 }
 
 
+SELECTIONS = ("last", "best_eval")
+
+
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
     """PPO on the group task. The policy is a small MLP on z (two layers, as in the papers)."""
@@ -70,6 +73,10 @@ class PPOConfig:
     # False skips brax's evaluation rollouts (one compile fewer): progress records then carry
     # the training metrics only. The smoke presets use it; the scores come from evaluate.
     run_evals: bool = True
+    # Which params become the policy: "last" (the end of training) or "best_eval" (the
+    # checkpoint brax's evaluation scored highest: early stopping on brax's eval episodes,
+    # which are not the evaluate stage's; needs run_evals). PPO here can peak, then fall.
+    select: str = "last"
 
     def validate(self) -> None:
         require(
@@ -95,6 +102,14 @@ class PPOConfig:
             f"got {self.learning_rate_schedule!r}",
         )
         require(self.desired_kl > 0, "ppo.desired_kl must be > 0")
+        require(
+            self.select in SELECTIONS,
+            f"ppo.select must be one of {SELECTIONS}, got {self.select!r}",
+        )
+        require(
+            self.select != "best_eval" or (self.run_evals and self.num_evals > 1),
+            "ppo.select=best_eval needs brax's evaluations (ppo.run_evals=true, ppo.num_evals > 1)",
+        )
         require(self.max_grad_norm >= 0, "ppo.max_grad_norm must be >= 0 (0: no clipping)")
         require(0 < self.discounting <= 1, "ppo.discounting must be in (0, 1]")
         devices = jax.local_device_count()
@@ -141,8 +156,8 @@ def checkpoint_folder(folder: Path, done_steps: int) -> Path:
     return root if done_steps == 0 else root / f"from-{done_steps:012d}"
 
 
-def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
-    """(path, step) of the newest complete brax checkpoint under folder/checkpoints.
+def checkpoints(folder: Path) -> list[tuple[int, Path]]:
+    """(step, path) of every complete brax checkpoint under folder/checkpoints, oldest first.
 
     brax numbers a run's checkpoints from its own step 0, so a run resumed after N steps saves
     into checkpoints/from-<N>/ (its steps count from N); left in checkpoints/, it would overwrite
@@ -155,10 +170,49 @@ def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
         for path in base.glob("[0-9]*"):
             if (path / "ppo_network_config.json").exists():
                 found.append((offset + int(path.name), path))
+    return sorted(found)
+
+
+def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
+    """(path, step) of the newest complete brax checkpoint under folder/checkpoints."""
+    found = checkpoints(folder)
     if not found:
         return None
-    step, path = max(found)
+    step, path = found[-1]
     return path, step
+
+
+def best_checkpoint(folder: Path) -> tuple[Path, int, float] | None:
+    """(path, step, eval reward) of the checkpoint brax's evaluation scored highest.
+
+    brax saves the params, then evaluates those same params, at every step it reports, so a
+    progress record's eval/episode_reward belongs to the checkpoint of its step (a resumed run
+    evaluates its first checkpoint again; the later record counts). None without evaluations.
+    """
+    progress = Path(folder) / "progress.jsonl"
+    if not progress.exists():
+        return None
+    rewards = {}
+    for line in progress.read_text().splitlines():
+        record = json.loads(line)
+        if "eval/episode_reward" in record:
+            rewards[record["step"]] = record["eval/episode_reward"]
+    scored = [(rewards[step], step, path) for step, path in checkpoints(folder) if step in rewards]
+    if not scored:
+        return None
+    reward, step, path = max(scored, key=lambda item: (item[0], -item[1]))  # ties: the earlier
+    return path, step, reward
+
+
+def _save_selected(out: Path, folder: Path, cfg: PPOConfig, env, params, extra: dict) -> None:
+    """Saves the policy `cfg.select` names: the final params, or the best-evaluated checkpoint."""
+    best = best_checkpoint(folder) if cfg.select == "best_eval" else None
+    if best is not None:
+        path, step, reward = best
+        params = tuple(ppo_checkpoint.load(path))
+        extra = {**extra, "selected": {"step": step, "eval_reward": reward, "from": str(path)}}
+        print(f"[ppo] keeping the checkpoint of step {step} (brax eval reward {reward:.1f})")
+    save_policy(out, cfg, env, params, extra)
 
 
 def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, desc="ppo"):
@@ -179,7 +233,9 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
         print(f"[ppo] resuming from {restore} ({done_steps} of {cfg.num_timesteps} steps done)")
         if done_steps >= cfg.num_timesteps:  # finished, but stopped before saving the policy
             params = tuple(ppo_checkpoint.load(restore))
-            save_policy(out, cfg, env, params, {"train_seconds": None, "from": str(restore)})
+            _save_selected(
+                out, folder, cfg, env, params, {"train_seconds": None, "from": str(restore)}
+            )
             return out
     remaining = cfg.num_timesteps - done_steps
     bar = tqdm(total=cfg.num_timesteps, initial=done_steps, desc=desc, unit="step")
@@ -231,7 +287,7 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
         restore_checkpoint_path=str(restore) if restore else None,
     )
     bar.close()
-    save_policy(out, cfg, env, params, {"train_seconds": time.perf_counter() - start})
+    _save_selected(out, folder, cfg, env, params, {"train_seconds": time.perf_counter() - start})
     return out
 
 
