@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +18,7 @@ from mvt_jax import peg_pipeline, pipeline
 from mvt_jax import peg_representation as rep
 from mvt_jax.data import peg as peg_data
 from mvt_jax.models.multimodal import MultimodalModel
+from mvt_jax.policy import ppo
 
 
 @pytest.fixture(scope="module")
@@ -212,3 +214,19 @@ def test_the_report_shows_reconstruction_errors_and_the_paper_beside_each_policy
     assert "| reconstruction | 1 | - | - | - | - | - | - | rgb 0.0123, ft 0.5000 | 5 |" in text
     assert "| heuristic | 50.0% | 75.0% | 12 | - |" in text
     assert "| ppo-latent-reconstruction | 50.0% | 75.0% | 12 | 36% (T-RO) |" in text
+
+
+def test_every_checkpoint_of_a_run_is_scored(peg_run, tmp_path, monkeypatch):
+    """benchmarks/peg_checkpoint_success.py scores each saved PPO checkpoint beside the
+    heuristic (CPU-sized: it must run, its rates must be rates)."""
+    run, _ = peg_run
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import peg_checkpoint_success
+
+    out = tmp_path / "checkpoints.json"
+    argv = [str(run), "--episodes", "2", "--steps", "5", "--json", str(out)]
+    assert peg_checkpoint_success.main(argv) == 0
+    rows = json.loads(out.read_text())["rows"]
+    steps = [s for s, _ in ppo.checkpoints(run / "ppo" / "ppo-latent-full")]
+    assert steps and [r["checkpoint_step"] for r in rows] == [None, *steps]
+    assert all(0.0 <= r["success_at_end"] <= r["ever_inserted"] <= 1.0 for r in rows)

@@ -157,13 +157,14 @@ def checkpoint_folder(folder: Path, done_steps: int) -> Path:
 
 
 def checkpoints(folder: Path) -> list[tuple[int, Path]]:
-    """(step, path) of every complete brax checkpoint under folder/checkpoints, oldest first.
+    """(step, absolute path) of every complete brax checkpoint under folder/checkpoints, oldest
+    first.
 
     brax numbers a run's checkpoints from its own step 0, so a run resumed after N steps saves
     into checkpoints/from-<N>/ (its steps count from N); left in checkpoints/, it would overwrite
     the first run's checkpoints under the same numbers.
     """
-    root = Path(folder) / "checkpoints"
+    root = Path(folder).resolve() / "checkpoints"  # orbax restores from absolute paths only
     roots = [(root, 0)] + [(p, int(p.name.removeprefix("from-"))) for p in root.glob("from-*")]
     found = []
     for base, offset in roots:
@@ -182,25 +183,30 @@ def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
     return path, step
 
 
-def best_checkpoint(folder: Path) -> tuple[Path, int, float] | None:
-    """(path, step, eval reward) of the checkpoint brax's evaluation scored highest.
+def eval_rewards(folder: Path) -> dict[int, float]:
+    """brax's eval reward per step from folder/progress.jsonl ({} without evaluations).
 
-    brax saves the params, then evaluates those same params, at every step it reports, so a
-    progress record's eval/episode_reward belongs to the checkpoint of its step (a resumed run
-    evaluates its first checkpoint again; the later record counts). None without evaluations.
+    brax saves the params, then evaluates those same params, at every step it reports, so the
+    reward of a step belongs to the checkpoint of that step; a resumed run evaluates its first
+    checkpoint again, and the later record counts.
     """
     progress = Path(folder) / "progress.jsonl"
-    if not progress.exists():
-        return None
     rewards = {}
-    for line in progress.read_text().splitlines():
+    for line in progress.read_text().splitlines() if progress.exists() else []:
         record = json.loads(line)
         if "eval/episode_reward" in record:
             rewards[record["step"]] = record["eval/episode_reward"]
+    return rewards
+
+
+def best_checkpoint(folder: Path) -> tuple[Path, int, float] | None:
+    """(path, step, eval reward) of the checkpoint brax's evaluation scored highest (ties: the
+    earlier); None without evaluated checkpoints."""
+    rewards = eval_rewards(folder)
     scored = [(rewards[step], step, path) for step, path in checkpoints(folder) if step in rewards]
     if not scored:
         return None
-    reward, step, path = max(scored, key=lambda item: (item[0], -item[1]))  # ties: the earlier
+    reward, step, path = max(scored, key=lambda item: (item[0], -item[1]))
     return path, step, reward
 
 

@@ -1,0 +1,78 @@
+"""Insertion success of every saved PPO checkpoint of a peg run, beside brax's eval reward.
+
+  python benchmarks/peg_checkpoint_success.py RUN_DIR [--policy ppo-latent-full]
+      [--min-step 0] [--episodes 32] [--steps 100] [--json PATH]
+
+PPO on the peg task can peak and then fall (RESULTS.md): this scores each checkpoint brax saved
+(`ppo.checkpoints`, across resumed runs) as the pipeline's evaluation scores a policy
+(peg_pipeline.success_rates: the same worlds for every checkpoint, one compiled program), next
+to the eval reward brax logged for it, so one can see where to stop and whether brax's reward
+ranks the checkpoints as the success rate does. Nothing is written into the run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+from timing import header, write_json
+
+from envs.peg_insertion import heuristic_action
+from mvt_jax import peg_pipeline
+from mvt_jax.policy import ppo
+
+
+def as_policy_folder(checkpoint: Path, like: Path, out: Path) -> Path:
+    """A policy folder (`ppo.load_policy` reads it) holding a checkpoint's params, with the
+    network description of the run's own saved policy."""
+    out.mkdir(parents=True)
+    (out / "policy.json").write_text((like / "policy.json").read_text())
+    params = tuple(ppo.ppo_checkpoint.load(checkpoint))
+    ppo.ocp.PyTreeCheckpointer().save(out / "params", params, force=True)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--policy", help="the run's PPO policy (default: its first)")
+    parser.add_argument("--min-step", type=int, default=0, help="skip earlier checkpoints")
+    parser.add_argument("--episodes", type=int, default=32)
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    cfg, representations, policies = peg_pipeline.load_run(args.run_dir)
+    name = args.policy or next(iter(policies), None)
+    if name not in policies:
+        parser.error(f"{args.run_dir} has no finished PPO policy {name!r}; it has {list(policies)}")
+    ppo_dir = policies[name].parent
+    found = [(s, p) for s, p in ppo.checkpoints(ppo_dir) if s >= args.min_step]
+    if not found:
+        parser.error(f"no checkpoints at or after step {args.min_step} in {ppo_dir}")
+    rewards = ppo.eval_rewards(ppo_dir)
+    env = peg_pipeline.acting_env(cfg, args.steps)
+    wrapped = peg_pipeline.policy_env(cfg, name, representations, env)
+    head = header("peg_checkpoint_success", run_dir=str(args.run_dir), policy=name)
+    print(json.dumps(head), flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        scored = {"heuristic": lambda state, key: heuristic_action(env, state)}
+        for step, path in found:
+            folder = as_policy_folder(path, policies[name], Path(tmp) / str(step))
+            act = ppo.load_policy(folder)[0]
+            scored[str(step)] = lambda state, key, act=act: act(wrapped.observe(state.obs), key)
+        rates = peg_pipeline.success_rates(env, scored, args.episodes, args.steps, cfg.seed + 1)
+    rows = []
+    for key, rate in rates.items():
+        step = None if key == "heuristic" else int(key)
+        row = {"checkpoint_step": step, "brax_eval_reward": rewards.get(step), **rate}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    write_json(args.json, head, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
