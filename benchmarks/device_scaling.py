@@ -1,6 +1,6 @@
 """Data-parallel scaling from 1 to N devices: pretraining samples/s and PPO env steps/s (issue 9).
 
-  python benchmarks/device_scaling.py [--devices 1 2] [--work pretrain ppo]
+  python benchmarks/device_scaling.py [--devices 1 2 4] [--work pretrain ppo]
       [--pretrain-batch 256] [--ppo-envs 4096] [--json PATH]
 
 Weak scaling, as a user scales out: each device keeps the same share (`--pretrain-batch` samples
@@ -85,7 +85,12 @@ def measure(work: str, args: argparse.Namespace) -> dict:
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--devices", type=int, nargs="+", default=[1, 2])
+    parser.add_argument(
+        "--devices",
+        type=int,
+        nargs="+",
+        help="device counts (default: 1, 2, 4 ... up to every visible GPU; 1 and 2 on CPU)",
+    )
     parser.add_argument(
         "--work", nargs="+", choices=["pretrain", "ppo"], default=["pretrain", "ppo"]
     )
@@ -102,7 +107,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--json", type=Path)
     parser.add_argument("--child", choices=["pretrain", "ppo", "query"], help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if min(args.devices) < 1:
+    if args.devices and min(args.devices) < 1:
         parser.error("--devices must be >= 1")
     if (args.ppo_batch * args.ppo_minibatches) % args.ppo_envs:
         parser.error("--ppo-batch * --ppo-minibatches must be a multiple of --ppo-envs")
@@ -130,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
         print(found["error"], file=sys.stderr)
         return 1
     platform = "gpu" if found["platform"] == "gpu" else "cpu"
+    if not args.devices:
+        visible = found["devices"] if platform == "gpu" else 2
+        args.devices = sorted({min(2**k, visible) for k in range(visible.bit_length() + 1)})
     if platform == "gpu" and max(args.devices) > found["devices"]:
         print(f"asked for {max(args.devices)} devices, {found['devices']} visible", file=sys.stderr)
         return 2

@@ -36,6 +36,7 @@ PROFILES = {
         "peg_env_throughput.py": "--worlds 2 4 --steps 1 --reps 1 --c-worlds 8 --opengl-frames 4",
         "peg_heuristic_success.py": "--worlds 4 --steps 30",
         "peg_pretrain_throughput.py": "--sizes 64 --batch 4 --steps 2",
+        "device_scaling.py": "--devices 1 2 --work pretrain --pretrain-batch 2 --steps 1",
         "ppo_throughput.py": (
             "--observations privileged --envs 8 --batch-size 8 --minibatches 2 --unroll 5 "
             "--iterations 1 --eval-envs 2 --episode-length 10 --image-size 32"
@@ -48,6 +49,7 @@ PROFILES = {
         "peg_env_throughput.py": "--worlds 256 1024 4096 16384 --shapes square",
         "peg_heuristic_success.py": "--shapes square triangle hexagon round semicircle",
         "peg_pretrain_throughput.py": "--sizes 64 128 --batch 64 --steps 20 --torch-compile",
+        "device_scaling.py": "",  # 1, 2, 4 ... every visible GPU
         "ppo_throughput.py": "--envs 4096",
     },
 }
