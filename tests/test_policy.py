@@ -115,6 +115,24 @@ def test_the_adaptive_kl_schedule_moves_the_learning_rate_and_still_learns(tmp_p
     assert records[-1]["eval/episode_reward"] > -2.0, records[-1]
 
 
+def test_a_late_learning_rate_trains_a_second_phase_from_the_first_one_s_checkpoint(tmp_path):
+    """ppo.late_learning_rate: the steps after late_from x num_timesteps run as a second brax run
+    resumed from the first one's checkpoint (saved under checkpoints/from-<N>/), and the policy
+    still solves the trivial task."""
+    cfg = dataclasses.replace(TINY, late_learning_rate=3e-4, late_from=0.5)
+    assert ppo.phase(cfg, 0) == (20_000, 3e-3)
+    assert ppo.phase(cfg, 20_480) == (40_000, 3e-4)
+    assert ppo.phase(TINY, 0) == (40_000, 3e-3)
+    records = []
+    ppo.train(TargetEnv(), cfg, tmp_path, seed=0, log=records.append)
+    steps = [r["step"] for r in records]
+    assert steps == sorted(steps) and steps[-1] >= cfg.num_timesteps
+    (second,) = (tmp_path / "checkpoints").glob("from-*")
+    assert int(second.name.removeprefix("from-")) >= 20_000
+    assert ppo.latest_checkpoint(tmp_path)[1] == steps[-1]
+    assert records[-1]["eval/episode_reward"] > -2.0, records[-1]
+
+
 def test_bad_ppo_configs_are_refused_before_training():
     with pytest.raises(ValueError, match="ppo.observation"):
         dataclasses.replace(TINY, observation="rgb").validate()
@@ -126,6 +144,10 @@ def test_bad_ppo_configs_are_refused_before_training():
         dataclasses.replace(TINY, learning_rate_schedule="cosine").validate()
     with pytest.raises(ValueError, match="max_grad_norm"):
         dataclasses.replace(TINY, max_grad_norm=-1.0).validate()
+    with pytest.raises(ValueError, match="late_learning_rate"):
+        dataclasses.replace(TINY, late_learning_rate=-1e-4).validate()
+    with pytest.raises(ValueError, match="late_from"):
+        dataclasses.replace(TINY, late_from=1.0).validate()
     with pytest.raises(ValueError, match="ppo.select must be one of"):
         dataclasses.replace(TINY, select="best").validate()
     with pytest.raises(ValueError, match="needs brax's evaluations"):

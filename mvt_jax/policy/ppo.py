@@ -63,6 +63,12 @@ class PPOConfig:
     learning_rate_schedule: str = "none"
     desired_kl: float = 0.01
     max_grad_norm: float = 0.0  # > 0 clips the gradient's global norm; 0 does not clip
+    # A two-phase schedule: > 0 trains the steps from late_from x num_timesteps on at this rate,
+    # as a second brax run resumed from the first one's checkpoint (Adam's moments restart; one
+    # more compile). On the peg task a fixed 1e-3 peaked and fell, 3e-4 after 900k held
+    # (RESULTS.md, session 12). 0: one phase at learning_rate.
+    late_learning_rate: float = 0.0
+    late_from: float = 0.75
     entropy_cost: float = 1e-3
     discounting: float = 0.9
     normalize_observations: bool = True
@@ -102,6 +108,8 @@ class PPOConfig:
             f"got {self.learning_rate_schedule!r}",
         )
         require(self.desired_kl > 0, "ppo.desired_kl must be > 0")
+        require(self.late_learning_rate >= 0, "ppo.late_learning_rate must be >= 0 (0: off)")
+        require(0 < self.late_from < 1, "ppo.late_from must be in (0, 1)")
         require(
             self.select in SELECTIONS,
             f"ppo.select must be one of {SELECTIONS}, got {self.select!r}",
@@ -243,13 +251,12 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
                 out, folder, cfg, env, params, {"train_seconds": None, "from": str(restore)}
             )
             return out
-    remaining = cfg.num_timesteps - done_steps
     bar = tqdm(total=cfg.num_timesteps, initial=done_steps, desc=desc, unit="step")
     clock = {"start": time.perf_counter(), "last": done_steps}
 
     def progress(step, metrics):
         now = time.perf_counter()
-        total = done_steps + int(step)
+        total = done_steps + int(step)  # the phase's own steps count from done_steps
         record = {
             "step": total,
             "seconds": now - clock["start"],
@@ -266,16 +273,42 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
 
     folder.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    make_policy, params, _ = ppo_train.train(
+    while done_steps < cfg.num_timesteps:
+        target, learning_rate = phase(cfg, done_steps)
+        if done_steps:
+            print(f"[ppo] from step {done_steps} to {target} at learning rate {learning_rate:g}")
+        params = _brax_train(
+            env, cfg, folder, seed, done_steps, target, learning_rate, restore, progress
+        )
+        restore, done_steps = latest_checkpoint(folder)
+    bar.close()
+    _save_selected(out, folder, cfg, env, params, {"train_seconds": time.perf_counter() - start})
+    return out
+
+
+def phase(cfg: PPOConfig, done_steps: int) -> tuple[int, float]:
+    """(step to train up to, learning rate) of the training phase that starts at done_steps."""
+    switch = int(cfg.late_from * cfg.num_timesteps)
+    if cfg.late_learning_rate > 0 and done_steps < switch:
+        return switch, cfg.learning_rate
+    if cfg.late_learning_rate > 0:
+        return cfg.num_timesteps, cfg.late_learning_rate
+    return cfg.num_timesteps, cfg.learning_rate
+
+
+def _brax_train(env, cfg, folder, seed, done_steps, target, learning_rate, restore, progress):
+    """One brax PPO run from done_steps (restoring `restore`) to at least `target` steps; its
+    checkpoints go to checkpoint_folder(folder, done_steps). Returns the final params."""
+    _, params, _ = ppo_train.train(
         environment=env,
-        num_timesteps=remaining,
+        num_timesteps=target - done_steps,
         num_envs=cfg.num_envs,
         episode_length=cfg.episode_length,
         unroll_length=cfg.unroll_length,
         batch_size=cfg.batch_size,
         num_minibatches=cfg.num_minibatches,
         num_updates_per_batch=cfg.num_updates_per_batch,
-        learning_rate=cfg.learning_rate,
+        learning_rate=learning_rate,
         learning_rate_schedule=LR_SCHEDULES[cfg.learning_rate_schedule],
         desired_kl=cfg.desired_kl,
         max_grad_norm=cfg.max_grad_norm or None,
@@ -292,9 +325,7 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
         save_checkpoint_path=str(checkpoint_folder(folder, done_steps)),
         restore_checkpoint_path=str(restore) if restore else None,
     )
-    bar.close()
-    _save_selected(out, folder, cfg, env, params, {"train_seconds": time.perf_counter() - start})
-    return out
+    return params
 
 
 def save_policy(folder: Path, cfg: PPOConfig, env, params, extra: dict) -> None:
