@@ -220,11 +220,16 @@ PRESETS = {
         "gpu",
         data=peg_data.PegDataConfig(num_episodes=2048, episode_length=50, parallel_episodes=1024),
         representation=_representation(batch_size=256, epochs=20),
+        # 20,480 env steps per PPO iteration, ~146 iterations: on CPU the latent policy needed
+        # 100-200 (4,096 envs x batch 512 x 32 would be 163,840 per iteration, 12 in 2M steps).
+        # The last quarter at 3e-4: at a fixed 1e-3 the peg policy peaked, then fell (RESULTS.md,
+        # session 12). Not yet measured on a GPU.
         ppo=peg_ppo_config(
-            num_timesteps=2_000_000,
-            num_envs=4096,
-            batch_size=512,
-            num_minibatches=32,
+            num_timesteps=3_000_000,
+            num_envs=1024,
+            batch_size=256,
+            num_minibatches=8,
+            late_learning_rate=3e-4,
             num_evals=10,
             num_eval_envs=256,
         ),

@@ -46,7 +46,7 @@ SELECTIONS = ("last", "best_eval")
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    """PPO on the group task. The policy is a small MLP on z (two layers, as in the papers)."""
+    """brax PPO for either task. The policy is a small MLP on z (two layers, as in the papers)."""
 
     observation: str = "latent"  # latent | privileged | pixels
     encoder: str = "vae1"  # which study model's encoder gives the latent
@@ -112,7 +112,7 @@ class PPOConfig:
         require(0 < self.late_from < 1, "ppo.late_from must be in (0, 1)")
         require(
             self.select in SELECTIONS,
-            f"ppo.select must be one of {SELECTIONS}, got {self.select!r}",
+            f"ppo.select must be one of {list(SELECTIONS)}, got {self.select!r}",
         )
         require(
             self.select != "best_eval" or (self.run_evals and self.num_evals > 1),
