@@ -156,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
         for n in sorted(set(args.devices)):
             row = {"work": work, **run_child([*forwarded, "--child", work], child_env(n, platform))}
             if "error" not in row:
-                base = base or (row["rate"] if n == 1 else None)
+                if n == 1:
+                    base = row["rate"]
                 if base:
                     row["speedup"] = row["rate"] / base
                     row["efficiency"] = row["speedup"] / row["devices"]

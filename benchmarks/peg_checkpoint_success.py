@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from pathlib import Path
 
 from timing import header, write_json
@@ -23,16 +22,6 @@ from timing import header, write_json
 from envs.peg_insertion import heuristic_action
 from mvt_jax import peg_pipeline
 from mvt_jax.policy import ppo
-
-
-def as_policy_folder(checkpoint: Path, like: Path, out: Path) -> Path:
-    """A policy folder (`ppo.load_policy` reads it) holding a checkpoint's params, with the
-    network description of the run's own saved policy."""
-    out.mkdir(parents=True)
-    (out / "policy.json").write_text((like / "policy.json").read_text())
-    params = tuple(ppo.ppo_checkpoint.load(checkpoint))
-    ppo.ocp.PyTreeCheckpointer().save(out / "params", params, force=True)
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,13 +46,11 @@ def main(argv: list[str] | None = None) -> int:
     wrapped = peg_pipeline.policy_env(cfg, name, representations, env)
     head = header("peg_checkpoint_success", run_dir=str(args.run_dir), policy=name)
     print(json.dumps(head), flush=True)
-    with tempfile.TemporaryDirectory() as tmp:
-        scored = {"heuristic": lambda state, key: heuristic_action(env, state)}
-        for step, path in found:
-            folder = as_policy_folder(path, policies[name], Path(tmp) / str(step))
-            act = ppo.load_policy(folder)[0]
-            scored[str(step)] = lambda state, key, act=act: act(wrapped.observe(state.obs), key)
-        rates = peg_pipeline.success_rates(env, scored, args.episodes, args.steps, cfg.seed + 1)
+    scored = {"heuristic": lambda state, key: heuristic_action(env, state)}
+    for step, path in found:  # the run's policy network with each checkpoint's params
+        act = ppo.load_policy(policies[name], checkpoint=path)[0]
+        scored[str(step)] = lambda state, key, act=act: act(wrapped.observe(state.obs), key)
+    rates = peg_pipeline.success_rates(env, scored, args.episodes, args.steps, cfg.seed + 1)
     rows = []
     for key, rate in rates.items():
         step = None if key == "heuristic" else int(key)

@@ -342,16 +342,18 @@ def save_policy(folder: Path, cfg: PPOConfig, env, params, extra: dict) -> None:
     (folder / "policy.json").write_text(json.dumps(meta, indent=2))
 
 
-def load_policy(folder: Path, deterministic: bool = True):
+def load_policy(folder: Path, deterministic: bool = True, checkpoint: Path | None = None):
     """(policy(obs, rng) -> action in [-1, 1], params) rebuilt from a saved policy folder.
 
     Not brax's load_policy (it fails on its own checkpoints, REFERENCE.md D): the network is
-    rebuilt from our config and the params restored as saved.
+    rebuilt from our config and the params restored as saved. `checkpoint` (one of the run's
+    brax checkpoints, see `checkpoints`) takes the params from there instead of the folder's.
     """
     folder = Path(folder).resolve()
     meta = json.loads((folder / "policy.json").read_text())
     cfg = config_lib.from_dict(PPOConfig, meta["ppo"])
-    params = ppo_checkpoint.load(folder / "params")
+    source = Path(checkpoint).resolve() if checkpoint else folder / "params"
+    params = ppo_checkpoint.load(source)
     observation_size = {k: tuple(v) for k, v in meta["observation_size"].items()}
     kwargs = {}
     if cfg.normalize_observations:
