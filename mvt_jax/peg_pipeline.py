@@ -324,6 +324,7 @@ def representation_panels(history: list[dict]) -> dict[str, list[str]]:
         "validation loss": ["val/loss"],
         "contact / pairing (val)": [
             "val/contact_auroc",
+            "val/contact_auroc_ft_peak",
             "val/contact_accuracy",
             "val/pairing_accuracy",
         ],
@@ -514,6 +515,7 @@ def representation_rows(representations: dict[str, Path]) -> list[dict]:
     """The best validation epoch's quality scores of each representation."""
     keys = (
         "contact_auroc",
+        "contact_auroc_ft_peak",
         "pairing_accuracy",
         "ee_mse",
         "flow_epe",
@@ -540,7 +542,8 @@ def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalCon
     lines = [
         "## Representations (held-out episodes, best validation epoch)",
         "",
-        "| representation | epoch | contact AUROC | pairing acc. | next-pose MSE | flow EPE (px)"
+        "| representation | epoch | contact AUROC (peak-force peer) | pairing acc. | next-pose MSE"
+        " | flow EPE (px)"
         " | zero-flow EPE | hole-offset probe, mm: z+proprio / proprio / depth px+proprio / mean"
         " | input MSE (reconstruction) | train s |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|",
@@ -550,8 +553,11 @@ def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalCon
         probe = "-"
         if r.get(f"{rep.PROBE}/latent") is not None:
             probe = " / ".join(f"{r[f'{rep.PROBE}/{k}']:.1f}" for k in rep.PROBE_COLUMNS)
+        contact = _fmt(r["contact_auroc"])
+        if r.get("contact_auroc_ft_peak") is not None:  # older runs did not score the peer
+            contact += f" ({r['contact_auroc_ft_peak']:.3f})"
         lines.append(
-            f"| {r['representation']} | {r['best_epoch']} | {_fmt(r['contact_auroc'])} | "
+            f"| {r['representation']} | {r['best_epoch']} | {contact} | "
             f"{_fmt(r['pairing_accuracy'])} | {_fmt(r['ee_mse'], 4)} | {_fmt(r['flow_epe'])} | "
             f"{_fmt(r['flow_epe_zero_baseline'])} | {probe} | {', '.join(recon) or '-'} | "
             f"{r['train_seconds']:.0f} |"

@@ -94,6 +94,8 @@ def make_evaluate(model: MultimodalModel, loss_fn):
         result = {
             "contact_logit": out["contact_logit"],
             "contact_label": batch["contact_next"],
+            # A peer that learns nothing: the window's largest force reading.
+            "ft_peak": jnp.max(jnp.abs(batch["ft"][..., :3]), axis=(1, 2)),
             "paired_logit": out["paired_logit"],
             "unpaired_logit": model.apply(
                 {"params": params},
@@ -144,6 +146,7 @@ def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: in
         metrics.update(
             contact_accuracy=float(np.mean((out["contact_logit"] > 0) == contact)),
             contact_auroc=auroc(out["contact_logit"], out["contact_label"]),
+            contact_auroc_ft_peak=auroc(out["ft_peak"], out["contact_label"]),
             pairing_accuracy=float(
                 np.mean(np.concatenate([out["paired_logit"] > 0, out["unpaired_logit"] <= 0]))
             ),
@@ -407,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     best = min(history, key=lambda r: r["val/loss"])
     keys = (
         "val/contact_auroc",
+        "val/contact_auroc_ft_peak",
         "val/contact_accuracy",
         "val/pairing_accuracy",
         "val/ee_mse",

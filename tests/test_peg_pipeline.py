@@ -192,6 +192,7 @@ def test_the_report_shows_reconstruction_errors_and_the_paper_beside_each_policy
             "best_epoch": 3,
             **blank,
             "contact_auroc": 0.9,
+            "contact_auroc_ft_peak": 0.954,
             "train_seconds": 10.0,
             **{
                 f"probe/hole_offset_mm/{k}": v
@@ -210,7 +211,7 @@ def test_the_report_shows_reconstruction_errors_and_the_paper_beside_each_policy
     rate = {"success_at_end": 0.5, "ever_inserted": 0.75, "median_first_success_step": 12.0}
     rows = [{"policy": p, **rate} for p in ("heuristic", "ppo-latent-reconstruction")]
     text = peg_pipeline.markdown_tables(rep_rows, rows, peg_pipeline.PegEvalConfig())
-    assert "| full | 3 | 0.900 | - | - | - | - | 7.8 / 10.0 / 1.7 / 9.5 | - | 10 |" in text
+    assert "| full | 3 | 0.900 (0.954) | - | - | - | - | 7.8 / 10.0 / 1.7 / 9.5 | - | 10 |" in text
     assert "| reconstruction | 1 | - | - | - | - | - | - | rgb 0.0123, ft 0.5000 | 5 |" in text
     assert "| heuristic | 50.0% | 75.0% | 12 | - |" in text
     assert "| ppo-latent-reconstruction | 50.0% | 75.0% | 12 | 36% (T-RO) |" in text
