@@ -7,7 +7,8 @@ PPO on the peg task can peak and then fall (RESULTS.md): this scores each checkp
 (`ppo.checkpoints`, across resumed runs) as the pipeline's evaluation scores a policy
 (peg_pipeline.success_rates: the same worlds for every checkpoint, one compiled program), next
 to the eval reward brax logged for it, so one can see where to stop and whether brax's reward
-ranks the checkpoints as the success rate does. Nothing is written into the run folder.
+ranks the checkpoints as the success rate does. A run stopped before PPO saved its policy is
+scored too (its network rebuilt from the run's config). Nothing is written into the run folder.
 """
 
 from __future__ import annotations
@@ -34,10 +35,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     cfg, representations, policies = peg_pipeline.load_run(args.run_dir)
-    name = args.policy or next(iter(policies), None)
-    if name not in policies:
-        parser.error(f"{args.run_dir} has no finished PPO policy {name!r}; it has {list(policies)}")
-    ppo_dir = policies[name].parent
+    trained = [  # finished or not
+        n
+        for n in peg_pipeline.policy_names(cfg)
+        if ppo.checkpoints(args.run_dir / "ppo" / n) or n in policies
+    ]
+    name = args.policy or next(iter(trained), None)
+    if name not in trained:
+        parser.error(f"{args.run_dir} has no PPO checkpoints of {name!r}; it has {trained}")
+    ppo_dir = (args.run_dir / "ppo" / name).resolve()
     found = [(s, p) for s, p in ppo.checkpoints(ppo_dir) if s >= args.min_step]
     if not found:
         parser.error(f"no checkpoints at or after step {args.min_step} in {ppo_dir}")
@@ -48,7 +54,11 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(head), flush=True)
     scored = {"heuristic": lambda state, key: heuristic_action(env, state)}
     for step, path in found:  # the run's policy network with each checkpoint's params
-        act = ppo.load_policy(policies[name], checkpoint=path)[0]
+        if name in policies:
+            act = ppo.load_policy(policies[name], checkpoint=path)[0]
+        else:
+            run_cfg = peg_pipeline.policy_ppo_config(cfg, name)
+            act = ppo.load_checkpoint_policy(path, run_cfg, wrapped)[0]
         scored[str(step)] = lambda state, key, act=act: act(wrapped.observe(state.obs), key)
     rates = peg_pipeline.success_rates(env, scored, args.episodes, args.steps, cfg.seed + 1)
     rows = []

@@ -212,18 +212,22 @@ PRESETS = {
         ),
         eval=PegEvalConfig(episodes=256, steps=100),
     ),
-    # The issue's one-command GPU pipeline (>= 100k samples, the full representation, PPO on its
-    # latent and on privileged state, evaluation; goal < 15 min on one H100). Every ablation
-    # trains its own representation and PPO policy, ~6x the work: `paper`, or add them with
+    # The issue's one-command GPU pipeline (>= 100k samples, a representation, PPO on its latent
+    # and on privileged state, evaluation; goal < 15 min on one H100). The representation is
+    # `episode_contrast` (the papers' objectives plus one that needs the hole): on an H200 its
+    # latent policy inserted 31 of 32 pegs after 2.1M PPO steps, where the papers' `full` latent
+    # does not place the hole (RESULTS.md, sessions 10 and 13). Every ablation trains its own
+    # representation and PPO policy, ~6x the work: `paper`, or add them with
     # --config.representations=full,no_haptics,no_vision,deterministic,no_pairing,reconstruction
     "gpu": lambda: _preset(
         "gpu",
-        data=peg_data.PegDataConfig(num_episodes=2048, episode_length=50, parallel_episodes=1024),
-        representation=_representation(batch_size=256, epochs=20),
+        data=peg_data.PegDataConfig(num_episodes=1024, episode_length=100, parallel_episodes=1024),
+        representation=_representation(batch_size=256, epochs=10),
+        representations=("episode_contrast",),
         # 20,480 env steps per PPO iteration, ~146 iterations: on CPU the latent policy needed
         # 100-200 (4,096 envs x batch 512 x 32 would be 163,840 per iteration, 12 in 2M steps).
-        # The last quarter at 3e-4: at a fixed 1e-3 the peg policy peaked, then fell (RESULTS.md,
-        # session 12). Not yet measured on a GPU.
+        # The last quarter at 3e-4: at a fixed 1e-3 the peg policy peaked, then fell on CPU
+        # (RESULTS.md, session 12); on the H200 it had not fallen by 2.4M (session 13).
         ppo=peg_ppo_config(
             num_timesteps=3_000_000,
             num_envs=1024,
@@ -397,11 +401,16 @@ def policy_names(cfg: PegTrainConfig) -> list[str]:
 def stage_ppo(folder: Path, cfg: PegTrainConfig, representations: dict[str, Path]) -> dict:
     trained = {}
     for name in policy_names(cfg):
-        kind = "privileged" if name == "ppo-privileged" else "latent"
-        run_cfg = dataclasses.replace(cfg.ppo, observation=kind)
         env = policy_env(cfg, name, representations)
+        run_cfg = policy_ppo_config(cfg, name)
         trained[name] = train_ppo(folder, name, env, run_cfg, folder / "ppo" / name, cfg.seed)
     return trained
+
+
+def policy_ppo_config(cfg: PegTrainConfig, name: str) -> ppo.PPOConfig:
+    """The PPO config the policy `name` trains with."""
+    kind = "privileged" if name == "ppo-privileged" else "latent"
+    return dataclasses.replace(cfg.ppo, observation=kind)
 
 
 def success_rates(

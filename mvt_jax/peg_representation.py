@@ -369,7 +369,12 @@ def load_representation(folder: str | Path):
         "proprio": jnp.zeros((1, 8)),
         "action": jnp.zeros((1, cfg.model.action_dim)),
     }
-    target = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), sample)["params"])
+    shapes = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), sample)["params"])
+    # Placed on this host's first device, not where the checkpoint was saved: without a
+    # sharding orbax takes the saved one, and a representation trained on a GPU would not
+    # load on a CPU.
+    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=here), shapes)
     params = ocp.StandardCheckpointer().restore(folder / "params", target)
     return model, params, meta
 

@@ -95,11 +95,17 @@ _LEARNING_STUDY = {"learning_rate": 1e-3, "kl_weight": 1e-4, "action_loss": "wra
 _GPU_PPO = ppo.PPOConfig(
     num_timesteps=3_000_000,
     num_envs=4096,
-    batch_size=1024,
-    num_minibatches=4,
+    # 16 minibatches of 256 with the gradient clipped at 1.0: 0.89 of perfect against 0.61 for
+    # 4 of 1,024 unclipped, on the same VAE (RESULTS.md, session 13).
+    batch_size=256,
+    num_minibatches=16,
+    max_grad_norm=1.0,
     learning_rate=3e-4,
     num_evals=5,
     num_eval_envs=256,
+    # brax's in-training evaluations cost ~30 s of compile at this size; the evaluate stage
+    # scores the policy anyway.
+    run_evals=False,
 )
 PRESETS = {
     "cpu-smoke": lambda: _preset(

@@ -231,3 +231,26 @@ def test_every_checkpoint_of_a_run_is_scored(peg_run, tmp_path, monkeypatch):
     steps = [s for s, _ in ppo.checkpoints(run / "ppo" / "ppo-latent-full")]
     assert steps and [r["checkpoint_step"] for r in rows] == [None, *steps]
     assert all(0.0 <= r["success_at_end"] <= r["ever_inserted"] <= 1.0 for r in rows)
+
+
+def test_a_checkpoint_loads_without_the_finished_policy_folder(peg_run):
+    """A run stopped before PPO saved policy/ (killed at a time limit, say) still has its
+    checkpoints: rebuilt from the run's config, each acts exactly as through the saved folder."""
+    run, _ = peg_run
+    cfg, representations, policies = peg_pipeline.load_run(run)
+    name = "ppo-latent-full"
+    env = peg_pipeline.policy_env(cfg, name, representations)
+    _, path = ppo.checkpoints(run / "ppo" / name)[-1]
+    saved, saved_params = ppo.load_policy(policies[name], checkpoint=path)
+    rebuilt, params = ppo.load_checkpoint_policy(
+        path, peg_pipeline.policy_ppo_config(cfg, name), env
+    )
+    for a, b in zip(jax.tree.leaves(saved_params), jax.tree.leaves(params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    rng = np.random.default_rng(0)
+    obs = {
+        k: jnp.asarray(rng.normal(size=(3, *shape)), jnp.float32)
+        for k, shape in env.observation_size.items()
+    }
+    key = jax.random.PRNGKey(0)
+    np.testing.assert_array_equal(np.asarray(saved(obs, key)), np.asarray(rebuilt(obs, key)))

@@ -351,13 +351,29 @@ def load_policy(folder: Path, deterministic: bool = True, checkpoint: Path | Non
     """
     folder = Path(folder).resolve()
     meta = json.loads((folder / "policy.json").read_text())
-    cfg = config_lib.from_dict(PPOConfig, meta["ppo"])
     source = Path(checkpoint).resolve() if checkpoint else folder / "params"
-    params = ppo_checkpoint.load(source)
     observation_size = {k: tuple(v) for k, v in meta["observation_size"].items()}
+    return _policy(
+        config_lib.from_dict(PPOConfig, meta["ppo"]),
+        observation_size,
+        meta["action_size"],
+        ppo_checkpoint.load(source),
+        deterministic,
+    )
+
+
+def load_checkpoint_policy(checkpoint: Path, cfg: PPOConfig, env, deterministic: bool = True):
+    """load_policy for a run stopped before it saved its policy folder: the network from the
+    run's PPO config and the env it trained on, the params from one of its checkpoints."""
+    observation_size = {k: tuple(v) for k, v in env.observation_size.items()}
+    params = ppo_checkpoint.load(Path(checkpoint).resolve())
+    return _policy(cfg, observation_size, env.action_size, params, deterministic)
+
+
+def _policy(cfg: PPOConfig, observation_size, action_size: int, params, deterministic: bool):
     kwargs = {}
     if cfg.normalize_observations:
         kwargs["preprocess_observations_fn"] = running_statistics.normalize
-    network = network_factory(cfg)(observation_size, meta["action_size"], **kwargs)
+    network = network_factory(cfg)(observation_size, action_size, **kwargs)
     inference = ppo_networks.make_inference_fn(network)(params, deterministic=deterministic)
     return (lambda obs, rng: inference(obs, rng)[0]), params
