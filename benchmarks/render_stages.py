@@ -7,12 +7,15 @@ Stages (each a lax.scan of `--frames` frames, compile and run time apart, like
 render_throughput.py): `depth` (nearest distance only), `cast` (nearest hit per pixel: depth
 and segmentation), `cast+normals` (the cast and the hit geom's surface normal, no shading),
 `render` (cast + normals + shading: RGB, depth, segmentation), `render+flow`
-(two renders and the flow).
+(two renders and the flow); and `cast+normals-carried` / `render-carried`, the same with the
+normal carried through the cast and the colours looked up by selects
+(`RenderConfig.carry_surface`), against the per-pixel gathers after the cast.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -28,7 +31,7 @@ from mvt_jax.render import RenderConfig, Renderer, raycast
 from mvt_jax.render.renderer import scene_poses
 
 
-def stages(renderer: Renderer):
+def stages(renderer: Renderer, carried: Renderer):
     scene = renderer.scene
 
     def cast(poses):
@@ -54,9 +57,20 @@ def stages(renderer: Renderer):
         n = raycast.surface_normal(scene, g, point, poses.geom_xpos, poses.geom_xmat)
         return jnp.sum(n) + jnp.sum(t) + jnp.sum(g).astype(jnp.float32)
 
-    def render(poses):
-        f = renderer.render(poses)
-        return jnp.sum(f.rgb) + jnp.sum(f.depth) + jnp.sum(f.segmentation).astype(jnp.float32)
+    def normals_carried(poses):
+        cam_pos = poses.cam_xpos[scene.camera_id]
+        dirs = raycast.rotate(poses.cam_xmat[scene.camera_id], renderer.rays)
+        t, g, n = raycast.cast(
+            scene.groups, cam_pos, dirs, poses.geom_xpos, poses.geom_xmat, normals=True
+        )
+        return jnp.sum(n) + jnp.sum(jnp.where(g >= 0, t, 0.0)) + jnp.sum(g).astype(jnp.float32)
+
+    def render_with(r: Renderer):
+        def render(poses):
+            f = r.render(poses)
+            return jnp.sum(f.rgb) + jnp.sum(f.depth) + jnp.sum(f.segmentation).astype(jnp.float32)
+
+        return render
 
     def render_flow(poses):
         moved = poses._replace(geom_xpos=poses.geom_xpos + 1e-3)
@@ -68,7 +82,9 @@ def stages(renderer: Renderer):
         "depth": depth_only,
         "cast": cast,
         "cast+normals": normals,
-        "render": render,
+        "cast+normals-carried": normals_carried,
+        "render": render_with(renderer),
+        "render-carried": render_with(carried),
         "render+flow": render_flow,
     }
 
@@ -84,12 +100,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     model = mujoco.MjModel.from_xml_string(primitives_xml(numslices=28))
-    renderer = Renderer(model, RenderConfig(camera=CAMERA, height=args.size, width=args.size))
+    cfg = RenderConfig(camera=CAMERA, height=args.size, width=args.size)
+    renderer = Renderer(model, cfg)
+    carried = Renderer(model, dataclasses.replace(cfg, carry_surface=True))
     data = batched_data(model, args.worlds)
     head = header("render_stages", worlds=args.worlds, size=args.size, frames=args.frames)
     print(json.dumps(head), flush=True)
     rows = []
-    for name, fn in stages(renderer).items():
+    for name, fn in stages(renderer, carried).items():
         if args.stages and name not in args.stages:
             continue
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -356,3 +358,64 @@ def test_unrolled_and_reduced_nearest_hit_agree(still_life):
     np.testing.assert_array_equal(g_gpu, g_cpu)
     np.testing.assert_array_equal(t_gpu, t_cpu)
     assert (np.asarray(g_cpu) >= 0).mean() > 0.5
+
+
+@pytest.mark.parametrize("unrolled", [False, True])
+def test_carried_normals_equal_the_looked_up_ones(still_life, unrolled):
+    """cast(normals=True) carries each hit's normal beside its hit test (GPU path: unrolled
+    selects; CPU path: argmin and take) and gives surface_normal's normals, on every type."""
+    from mvt_jax.render import raycast
+
+    model, data = still_life
+    renderer = Renderer(model, RenderConfig(camera="side", height=32, width=32))
+    poses, scene = scene_poses(data), renderer.scene
+    cam = scene.camera_id
+    dirs = raycast.rotate(poses.cam_xmat[cam], renderer.rays)
+    args = (poses.cam_xpos[cam], dirs, poses.geom_xpos, poses.geom_xmat)
+
+    @jax.jit
+    def both(*a):
+        t, g, carried = raycast.cast(scene.groups, *a, unrolled=unrolled, normals=True)
+        point = a[0] + jnp.where(g >= 0, t, 0.0)[:, None] * a[1]
+        return g, carried, raycast.surface_normal(scene, g, point, a[2], a[3])
+
+    g, carried, looked_up = both(*args)
+    hit = np.asarray(g) >= 0
+    drawn = {int(scene.geom_type[i]) for i in np.unique(np.asarray(g)[hit])}
+    assert len(drawn) >= 6  # planes, spheres, capsules, ellipsoids, cylinders, boxes, meshes
+    np.testing.assert_allclose(np.asarray(carried)[hit], np.asarray(looked_up)[hit], atol=1e-5)
+
+
+def test_select_lookup_equals_the_gather():
+    from mvt_jax.render import raycast
+
+    table = np.arange(12, dtype=np.float32).reshape(4, 3)
+    ids = jnp.array([[-1, 0, 3], [2, 1, 1]])
+    np.testing.assert_array_equal(
+        raycast.lookup(table, ids, unrolled=True), table[np.maximum(np.asarray(ids), 0)]
+    )
+    np.testing.assert_array_equal(
+        raycast.lookup(table[:, 0], ids, unrolled=True), [[0, 0, 9], [6, 3, 3]]
+    )
+
+
+@pytest.mark.parametrize("lit", [dict(), dict(alpha=0.5), dict(shadows=True)])
+def test_carried_surface_renders_the_same_images(still_life, lit):
+    model, data = still_life
+    if lit:  # the lit plane: a directional light, a translucent block, shadows
+        angle = np.radians(30.0)
+        model = mujoco.MjModel.from_xml_string(
+            LIT_PLANE.format(s=np.sin(angle), c=np.cos(angle), alpha=lit.get("alpha", 1.0))
+        )
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+    cfg = RenderConfig(
+        camera="down" if lit else "side", height=32, width=32, shadows=lit.get("shadows", False)
+    )
+    frames = [
+        jax.jit(Renderer(model, c).render)(scene_poses(data))
+        for c in (cfg, dataclasses.replace(cfg, carry_surface=True))
+    ]
+    np.testing.assert_array_equal(frames[0].segmentation, frames[1].segmentation)
+    np.testing.assert_array_equal(frames[0].depth, frames[1].depth)
+    np.testing.assert_allclose(frames[0].rgb, frames[1].rgb, atol=1e-5)

@@ -175,19 +175,78 @@ def _to_geom_frames(ids, origin, direction, xpos, xmat):
 
 
 def _group_hits(group: sc.TypeGroup, origin, direction, xpos, xmat):
-    """t [..., n] for the group's geoms. origin, direction: [..., 3]; xpos [ngeom, 3]."""
+    """(t [..., n], ray origins o and directions d in the group's geom frames) for the group's
+    geoms. origin, direction: [..., 3]; xpos [ngeom, 3]."""
     o, d = _to_geom_frames(group.geom_ids, origin, direction, xpos, xmat)
     if group.geom_type == sc.MESH:
-        return hit_mesh(o, d, group.planes)
+        return hit_mesh(o, d, group.planes), o, d
     size = tuple(jnp.asarray(group.size[:, k]) for k in range(3))
-    return _HIT[group.geom_type](o, d, size)
+    return _HIT[group.geom_type](o, d, size), o, d
 
 
-def cast(groups, origin, direction, xpos, xmat, t_min: float = 0.0, unrolled: bool | None = None):
+def _group_normals(group: sc.TypeGroup, o, d, t, xmat):
+    """World-frame surface normals (3 components [..., n], not unit) where each ray meets each
+    geom of the group, t from _group_hits (misses give finite garbage the caller discards).
+
+    The group's type is static, so only its own formula runs, elementwise on the same [..., n]
+    columns as its hit test (the same cases as surface_normal, which gathers per pixel)."""
+    t = jnp.where(jnp.isfinite(t), t, 0.0)
+    x = _axpy(t, d, o)  # the hit point in each geom's frame
+    size = tuple(jnp.asarray(group.size[:, k]) for k in range(3))
+    zero, one = jnp.zeros_like(x[0]), jnp.ones_like(x[0])
+    kind = group.geom_type
+    if kind == sc.PLANE:
+        local = (zero, zero, one)
+    elif kind == sc.SPHERE:
+        local = x
+    elif kind == sc.ELLIPSOID:
+        local = tuple(xk / jnp.maximum(sk, _EPS) ** 2 for xk, sk in zip(x, size, strict=True))
+    elif kind == sc.CAPSULE:
+        local = (x[0], x[1], x[2] - jnp.clip(x[2], -size[1], size[1]))
+    elif kind == sc.CYLINDER:
+        radial = jnp.sqrt(x[0] ** 2 + x[1] ** 2) / jnp.maximum(size[0], _EPS)
+        on_cap = jnp.abs(x[2]) / jnp.maximum(size[1], _EPS) > radial
+        local = (
+            jnp.where(on_cap, 0.0, x[0]),
+            jnp.where(on_cap, 0.0, x[1]),
+            jnp.where(on_cap, jnp.sign(x[2]), 0.0),
+        )
+    elif kind == sc.BOX:
+        r = tuple(jnp.abs(xk) / jnp.maximum(sk, _EPS) for xk, sk in zip(x, size, strict=True))
+        on_x = (r[0] >= r[1]) & (r[0] >= r[2])
+        on_y = ~on_x & (r[1] >= r[2])
+        on_z = ~on_x & ~on_y
+        faces = (on_x, on_y, on_z)
+        local = tuple(jnp.where(on, jnp.sign(xk), 0.0) for on, xk in zip(faces, x, strict=True))
+    else:  # a convex mesh: the face whose plane the point lies on (largest n . x - c)
+        best, local = -INF, (zero, zero, one)
+        for f in range(group.planes.shape[1]):
+            n = tuple(jnp.asarray(group.planes[:, f, k]) for k in range(3))
+            score = _dot(x, n) - jnp.asarray(group.planes[:, f, 3])
+            better = score > best
+            best = jnp.where(better, score, best)
+            local = tuple(jnp.where(better, nk, lk) for nk, lk in zip(n, local, strict=True))
+    mat = xmat[group.geom_ids]  # [n, 3, 3]: world = R local
+    return tuple(sum(mat[:, j, k] * local[k] for k in range(3)) for j in range(3))
+
+
+def cast(
+    groups,
+    origin,
+    direction,
+    xpos,
+    xmat,
+    t_min: float = 0.0,
+    unrolled: bool | None = None,
+    normals: bool = False,
+):
     """Nearest hit of each ray over all geoms of `groups`.
 
     origin: [3] or [..., 3]; direction: [..., 3]. Returns (t [...], geom id [...], -1 and +inf for
     a miss). Hits with t < t_min are ignored (the camera's near plane, or a shadow ray's offset).
+    `normals` adds a third output: the hit's world-frame surface normal [..., 3] (unit; +z for
+    a miss), computed for every geom beside its hit test and carried with the nearest, instead
+    of recomputed afterwards from per-pixel lookups as surface_normal does.
 
     How the nearest hit is kept depends on the backend (a static choice at trace time). On a GPU,
     a running elementwise minimum over the geoms, unrolled: XLA's variadic argmin reduction over
@@ -201,21 +260,53 @@ def cast(groups, origin, direction, xpos, xmat, t_min: float = 0.0, unrolled: bo
     origin = jnp.broadcast_to(origin, direction.shape)
     best_t = jnp.full(direction.shape[:-1], INF)
     best_id = jnp.full(direction.shape[:-1], -1, jnp.int32)
+    best_n = (jnp.zeros_like(best_t), jnp.zeros_like(best_t), jnp.ones_like(best_t))
     for group in groups:
-        t = _group_hits(group, origin, direction, xpos, xmat)
+        t, o, d = _group_hits(group, origin, direction, xpos, xmat)
         t = jnp.where(t >= t_min, t, INF)
+        n = _group_normals(group, o, d, t, xmat) if normals else None
         if unrolled:
             for i, geom_id in enumerate(group.geom_ids):
                 closer = t[..., i] < best_t
                 best_t = jnp.where(closer, t[..., i], best_t)
                 best_id = jnp.where(closer, jnp.int32(geom_id), best_id)
+                if normals:
+                    best_n = tuple(
+                        jnp.where(closer, nk[..., i], bk) for nk, bk in zip(n, best_n, strict=True)
+                    )
         else:
+            nearest = jnp.argmin(t, axis=-1)
             t_near = jnp.min(t, axis=-1)
-            id_near = jnp.asarray(group.geom_ids)[jnp.argmin(t, axis=-1)]
+            id_near = jnp.asarray(group.geom_ids)[nearest]
             closer = t_near < best_t
             best_t = jnp.where(closer, t_near, best_t)
             best_id = jnp.where(closer, id_near, best_id)
-    return best_t, best_id
+            if normals:
+                picked = [jnp.take_along_axis(nk, nearest[..., None], -1)[..., 0] for nk in n]
+                pairs = zip(picked, best_n, strict=True)
+                best_n = tuple(jnp.where(closer, pk, bk) for pk, bk in pairs)
+    if not normals:
+        return best_t, best_id
+    world = jnp.stack(best_n, axis=-1)
+    unit = world / jnp.maximum(jnp.linalg.norm(world, axis=-1, keepdims=True), _EPS)
+    return best_t, best_id, unit
+
+
+def lookup(table, ids, unrolled: bool | None = None):
+    """table[max(ids, 0)] for a small static table [ngeom, ...] and per-pixel ids [...].
+
+    On a GPU as a chain of selects over the table's rows (elementwise, so it fuses with what
+    reads it), on CPU as a gather; the backend choice is `cast`'s."""
+    table = np.asarray(table)
+    if unrolled is None:
+        unrolled = jax.default_backend() != "cpu"
+    if not unrolled:
+        return jnp.asarray(table)[jnp.maximum(ids, 0)]
+    out = jnp.broadcast_to(jnp.asarray(table[0]), ids.shape + table.shape[1:])
+    expand = (...,) + (None,) * (table.ndim - 1)
+    for i in range(1, len(table)):
+        out = jnp.where((ids == i)[expand], jnp.asarray(table[i]), out)
+    return out
 
 
 def surface_normal(scene: sc.Scene, geom, point, xpos, xmat):

@@ -32,6 +32,11 @@ class RenderConfig:
     shadows: bool = False  # hard shadows from lights with castshadow (one more cast per light)
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     flow_depth_tolerance: float = 0.01  # relative depth mismatch still "the same surface"
+    # The cast carries the nearest hit's surface normal (computed beside every geom's hit test)
+    # and the colour is looked up by selects, instead of both recomputed after the cast from
+    # per-pixel gathers: all elementwise, for GPU fusion. The same images either way; which is
+    # faster on a GPU is benchmarks/render_stages.py's `render` against `render-carried`.
+    carry_surface: bool = False
 
 
 class Frame(NamedTuple):
@@ -94,25 +99,18 @@ class Renderer:
         scene, cfg = self.scene, self.config
         pose = self.pose(data)
         dirs = raycast.rotate(pose.cam_mat, self.rays)
-        xpos, xmat = pose.geom_xpos, pose.geom_xmat
-        t, geom = raycast.cast(scene.groups, pose.cam_pos, dirs, xpos, xmat, t_min=scene.near)
-        hit = t <= scene.far
-        geom = jnp.where(hit, geom, -1)
-        t = jnp.where(hit, t, 0.0)
-
-        rgb = self._colour(data, pose, geom, pose.cam_pos + t[:, None] * dirs, dirs)
+        t, geom, normal = self._cast(scene.groups, pose, dirs)
+        rgb = self._colour(data, pose, geom, pose.cam_pos + t[:, None] * dirs, dirs, normal)
         if scene.has_translucent:
             # One layer of alpha blending: the nearest opaque surface shows through.
-            alpha = jnp.asarray(scene.rgba[:, 3])[jnp.maximum(geom, 0)]
-            t_back, g_back = raycast.cast(
-                scene.opaque_groups(), pose.cam_pos, dirs, xpos, xmat, t_min=scene.near
-            )
-            g_back = jnp.where(t_back <= scene.far, g_back, -1)
-            t_back = jnp.where(g_back >= 0, t_back, 0.0)
-            behind = self._colour(data, pose, g_back, pose.cam_pos + t_back[:, None] * dirs, dirs)
+            alpha = self._lookup(scene.rgba[:, 3], geom)
+            t_back, g_back, n_back = self._cast(scene.opaque_groups(), pose, dirs)
+            point = pose.cam_pos + t_back[:, None] * dirs
+            behind = self._colour(data, pose, g_back, point, dirs, n_back)
             rgb = jnp.where(
                 (alpha < 1.0)[:, None], alpha[:, None] * rgb + (1 - alpha[:, None]) * behind, rgb
             )
+        hit = geom >= 0
 
         h, w = cfg.height, cfg.width
         return Frame(
@@ -121,14 +119,39 @@ class Renderer:
             segmentation=geom.reshape(h, w).astype(jnp.int32),
         )
 
-    def _colour(self, data, pose: flow.Pose, geom, point, dirs):
+    def _cast(self, groups, pose: flow.Pose, dirs):
+        """(depth, geom id, normal or None) of the nearest visible hit per ray; a miss (or a hit
+        beyond the far plane) has id -1 and depth 0."""
         scene = self.scene
-        normal = raycast.surface_normal(scene, geom, point, pose.geom_xpos, pose.geom_xmat)
+        out = raycast.cast(
+            groups,
+            pose.cam_pos,
+            dirs,
+            pose.geom_xpos,
+            pose.geom_xmat,
+            t_min=scene.near,
+            normals=self.config.carry_surface,
+        )
+        t, geom = out[:2]
+        hit = t <= scene.far
+        normal = out[2] if self.config.carry_surface else None
+        return jnp.where(hit, t, 0.0), jnp.where(hit, geom, -1), normal
+
+    def _lookup(self, table, geom):
+        if self.config.carry_surface:
+            return raycast.lookup(table, geom)
+        return jnp.asarray(table)[jnp.maximum(geom, 0)]
+
+    def _colour(self, data, pose: flow.Pose, geom, point, dirs, normal=None):
+        scene = self.scene
+        if normal is None:
+            normal = raycast.surface_normal(scene, geom, point, pose.geom_xpos, pose.geom_xmat)
         # Face the viewer (the inside of a solid, seen from inside, is lit like its outside).
         normal = jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
         rgb = shading.shade(
             scene,
-            geom,
+            self._lookup(scene.rgba[:, :3], geom),
+            self._lookup(scene.emission, geom),
             point,
             normal,
             pose.cam_mat,

@@ -38,7 +38,8 @@ def light_directions(lights: sc.Lights, point, pos, xdir):
 
 def shade(
     scene: sc.Scene,
-    geom,
+    rgb,
+    emission,
     point,
     normal,
     cam_mat,
@@ -48,11 +49,10 @@ def shade(
     xmat,
     shadows: bool,
 ):
-    """RGB [..., 3] of hits on `geom` [...] at world `point`s with unit `normal`s (miss: unused)."""
+    """RGB [..., 3] of hits of colour `rgb` [..., 3] and emission [...] at world `point`s with
+    unit `normal`s (misses: unused)."""
     lights = scene.lights
-    g = jnp.maximum(geom, 0)
-    rgb = jnp.asarray(scene.rgba[:, :3])[g]
-    emission = jnp.asarray(scene.emission)[g][..., None]
+    emission = emission[..., None]
     # The headlight shines from the camera along its view axis (-z), so l = +z of the camera.
     head_l = cam_mat[:, 2]
     light = (
