@@ -37,6 +37,7 @@ PROFILES = {
         "peg_heuristic_success.py": "--worlds 4 --steps 30",
         "peg_pretrain_throughput.py": "--sizes 64 --batch 4 --steps 2",
         "device_scaling.py": "--devices 1 2 --work pretrain --pretrain-batch 2 --steps 1",
+        "preset_wall_time.py": "--tasks group --preset cpu-smoke --no-warm",
         "ppo_throughput.py": (
             "--observations privileged --envs 8 --batch-size 8 --minibatches 2 --unroll 5 "
             "--iterations 1 --eval-envs 2 --episode-length 10 --image-size 32"
@@ -51,6 +52,9 @@ PROFILES = {
         "peg_pretrain_throughput.py": "--sizes 64 128 --batch 64 --steps 20 --torch-compile",
         "device_scaling.py": "",  # 1, 2, 4 ... every visible GPU
         "ppo_throughput.py": "--envs 4096",
+        # Both tasks' gpu presets from an empty compilation cache (the goals' case): ~15 min; the
+        # warm runs as well would pass run_all's 30 min per script.
+        "preset_wall_time.py": "--tasks group peg --preset gpu --no-warm",
     },
 }
 

@@ -254,3 +254,20 @@ def test_a_checkpoint_loads_without_the_finished_policy_folder(peg_run):
     }
     key = jax.random.PRNGKey(0)
     np.testing.assert_array_equal(np.asarray(saved(obs, key)), np.asarray(rebuilt(obs, key)))
+
+
+def test_preset_wall_time_reads_a_runs_stage_times_and_scores(peg_run, monkeypatch):
+    """benchmarks/preset_wall_time.py's read-out of a finished run (the runs themselves are
+    whole train.py processes: too slow for the suite)."""
+    run, _ = peg_run
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import preset_wall_time
+
+    seconds = preset_wall_time.stage_seconds(run)
+    assert {"seconds/collect", "seconds/pretrain", "seconds/ppo", "seconds/total"} <= set(seconds)
+    assert seconds["seconds/total"] >= seconds["seconds/ppo"] > 0
+    evaluated = {
+        r["policy"]: r["success_at_end"]
+        for r in json.loads((run / "eval.json").read_text())["rows"]
+    }
+    assert preset_wall_time.scores(run) == {f"score/{k}": v for k, v in evaluated.items()}
