@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     if platform == "gpu" and max(args.devices) > found["devices"]:
         print(f"asked for {max(args.devices)} devices, {found['devices']} visible", file=sys.stderr)
         return 2
-    from timing import write_json
+    from timing import Results
 
     head = {
         "benchmark": "device_scaling",
@@ -149,8 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": "python " + " ".join([sys.argv[0], *forwarded]),
         "per_device": {"pretrain_batch": args.pretrain_batch, "ppo_envs": args.ppo_envs},
     }
-    print(json.dumps(head), flush=True)
-    rows = []
+    results = Results(args.json, head)
     for work in args.work:
         base = None
         for n in sorted(set(args.devices)):
@@ -161,9 +160,7 @@ def main(argv: list[str] | None = None) -> int:
                 if base:
                     row["speedup"] = row["rate"] / base
                     row["efficiency"] = row["speedup"] / row["devices"]
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-            write_json(args.json, head, rows)  # partial results survive a time limit
+            results.add(row)
     return 0
 
 

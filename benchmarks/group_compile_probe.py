@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,7 +22,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
-from timing import header, write_json
+from timing import Results, header
 
 from envs import conversation as conv
 from envs.group_orientation import GroupConfig, GroupOrientation
@@ -101,15 +100,12 @@ def main(argv: list[str] | None = None) -> int:
         f"scan_{args.scan_steps}_env_steps": (rollout, state),
     }
     head = header("group_compile_probe", worlds=args.worlds, image_size=args.image_size)
-    print(json.dumps(head), flush=True)
-    rows = [first, reset]
-    for row in rows:
-        print(json.dumps(row), flush=True)
+    results = Results(args.json, head)
+    results.add(first)
+    results.add(reset)
     for name, (fn, *fn_args) in pieces.items():
         row = {"piece": name, **lower_and_compile(fn, *fn_args)}
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-        write_json(args.json, head, rows)  # partial results survive a time limit
+        results.add(row)
     return 0
 
 

@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-from timing import compile_timed, header, peak_memory_bytes, timed, write_json
+from timing import Results, compile_timed, header, peak_memory_bytes, timed
 
 from envs.group_orientation import GroupConfig, GroupOrientation
 
@@ -85,11 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     cfg = dataclasses.replace(GroupConfig(), image_size=args.image_size, num_people=args.num_people)
     env = GroupOrientation(cfg)
     head = header("group_env_throughput", image_size=args.image_size, num_people=args.num_people)
-    print(json.dumps(head))
-    rows = []
+    results = Results(args.json, head)
     for worlds in args.worlds:
         row = measure(env, worlds, args.steps, args.reps)
-        rows.append(row)
+        results.add(row)
         print(
             f"worlds {worlds:>6}: {row['env_steps_per_s']:>12,.0f} env steps/s "
             f"(run {row['run_s'] * 1e3:.1f} ms / {args.steps} steps, "
@@ -97,7 +95,6 @@ def main(argv: list[str] | None = None) -> int:
             f" | render alone {row['render_images_per_s']:>12,.0f} images/s",
             flush=True,
         )
-    write_json(args.json, head, rows)
     return 0
 
 

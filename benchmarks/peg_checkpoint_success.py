@@ -14,11 +14,10 @@ scored too (its network rebuilt from the run's config). Nothing is written into 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from timing import header, write_json
+from timing import Results, header
 
 from envs.peg_insertion import heuristic_action
 from mvt_jax import peg_pipeline
@@ -50,8 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     rewards = ppo.eval_rewards(ppo_dir)
     env = peg_pipeline.acting_env(cfg, args.steps)
     wrapped = peg_pipeline.policy_env(cfg, name, representations, env)
-    head = header("peg_checkpoint_success", run_dir=str(args.run_dir), policy=name)
-    print(json.dumps(head), flush=True)
+    results = Results(
+        args.json, header("peg_checkpoint_success", run_dir=str(args.run_dir), policy=name)
+    )
     scored = {"heuristic": lambda state, key: heuristic_action(env, state)}
     for step, path in found:  # the run's policy network with each checkpoint's params
         if name in policies:
@@ -61,13 +61,10 @@ def main(argv: list[str] | None = None) -> int:
             act = ppo.load_checkpoint_policy(path, run_cfg, wrapped)[0]
         scored[str(step)] = lambda state, key, act=act: act(wrapped.observe(state.obs), key)
     rates = peg_pipeline.success_rates(env, scored, args.episodes, args.steps, cfg.seed + 1)
-    rows = []
     for key, rate in rates.items():
         step = None if key == "heuristic" else int(key)
         row = {"checkpoint_step": step, "brax_eval_reward": rewards.get(step), **rate}
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-    write_json(args.json, head, rows)
+        results.add(row)
     return 0
 
 

@@ -39,12 +39,12 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import rollout  # noqa: E402
 from timing import (  # noqa: E402
+    Results,
     add_solver_argument,
     compile_timed,
     header,
     peak_memory_bytes,
     timed,
-    write_json,
 )
 
 from envs.peg_insertion import PegConfig, PegInsertion  # noqa: E402
@@ -195,16 +195,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     head = header("peg_env_throughput", image_size=args.image_size, steps=args.steps)
-    print(json.dumps(head), flush=True)
-    rows = []
+    results = Results(args.json, head)
     for name in args.playground:
         env, why = playground_env(name)
         for worlds in args.worlds:
             row = {"playground": name, "worlds": worlds}
             row.update(playground_physics(env, worlds, args.steps, args.reps) if env else {})
             row.update({"error": why} if why else {}, peak_memory_bytes=peak_memory_bytes())
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            results.add(row)
             if why:
                 break  # the same reason at every size
     for shape in args.shapes:
@@ -232,9 +230,7 @@ def main(argv: list[str] | None = None) -> int:
                     row = {**setting, "worlds": worlds, "images": images}
                     row.update(mjx_control_steps(env, worlds, args.steps, args.reps))
                     row.update(peers, peak_memory_bytes=peak_memory_bytes())
-                    rows.append(row)
-                    print(json.dumps(row), flush=True)
-    write_json(args.json, head, rows)
+                    results.add(row)
     return 0
 
 

@@ -11,12 +11,11 @@ episodes inserted at the last step, ever inserted, and the median first-success 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import jax.numpy as jnp
-from timing import add_solver_argument, header, write_json
+from timing import Results, add_solver_argument, header
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
 from mvt_jax.peg_pipeline import success_rates
@@ -41,8 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     head = header("peg_heuristic_success", worlds=args.worlds, steps=args.steps)
-    print(json.dumps(head), flush=True)
-    rows = []
+    results = Results(args.json, head)
     for shape in args.shapes:
         for iterations, ls in args.solver:
             cfg = PegConfig(
@@ -52,9 +50,7 @@ def main(argv: list[str] | None = None) -> int:
             row.update(
                 success(PegInsertion(cfg), args.worlds, args.steps, args.aim_error, args.seed)
             )
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-    write_json(args.json, head, rows)
+            results.add(row)
     return 0
 
 

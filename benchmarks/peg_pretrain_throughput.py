@@ -16,7 +16,6 @@ skipped (with a reason in the row) when torch is not installed.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -25,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from timing import header, write_json
+from timing import Results, header
 
 from mvt_jax import sharding
 from mvt_jax.models.multimodal import (
@@ -141,10 +140,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--torch-compile", action="store_true")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
-    head = header("peg_pretrain_throughput", batch=args.batch, steps=args.steps)
-    print(json.dumps(head), flush=True)
+    results = Results(
+        args.json, header("peg_pretrain_throughput", batch=args.batch, steps=args.steps)
+    )
     peers = [("pytorch_eager", False)] + [("pytorch_compile", True)] * args.torch_compile
-    rows = []
     for size in args.sizes:
         ours = time_jax(size, args.batch, args.steps)
         row = {"image_size": size, **{f"ours_{k}": v for k, v in ours.items()}}
@@ -154,9 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             if "error" not in result:
                 row[f"{name}_same_parameter_count"] = result["parameters"] == ours["parameters"]
                 row[f"ours_speedup_vs_{name}"] = ours["samples_per_s"] / result["samples_per_s"]
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-        write_json(args.json, head, rows)  # partial results survive a time limit
+        results.add(row)
     return 0
 
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 from brax.envs.base import State, Wrapper
-from timing import header, write_json
+from timing import Results, header
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
 from mvt_jax import peg_pipeline
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     head = header("peg_privileged_ppo", **{k: v for k, v in vars(args).items() if k != "json"})
-    print(json.dumps(head), flush=True)
+    results = Results(args.json, head)
 
     env = PegInsertion(PegConfig(peg_shape=args.shape, image_size=0))
     if args.hole_error < 0:
@@ -112,11 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         "heuristic": lambda state, key: heuristic_action(env, state),
     }
     rates = peg_pipeline.success_rates(env, policies, args.worlds, args.steps, args.seed + 1)
-    rows = [{"policy": name, **rate} for name, rate in rates.items()]
-    rows[0].update(train_seconds=train_seconds, eval_reward_curve=curve)
-    for row in rows:
-        print(json.dumps(row), flush=True)
-    write_json(args.json, head, rows)
+    for i, (name, rate) in enumerate(rates.items()):
+        extra = {"train_seconds": train_seconds, "eval_reward_curve": curve} if i == 0 else {}
+        results.add({"policy": name, **rate, **extra})
     return 0
 
 

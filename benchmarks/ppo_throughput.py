@@ -92,17 +92,14 @@ def main() -> None:
     if (args.batch_size * args.minibatches) % args.envs:
         parser.error("--batch-size * --minibatches must be a multiple of --envs")
     head = timing.header("ppo_throughput", image_size=args.image_size)
-    print(head["device"])
-    rows = []
+    results = timing.Results(args.json, head)
     for kind in args.observations:
-        row = measure(kind, args)
-        rows.append(row)
+        row = results.add(measure(kind, args))
         print(
             f"{kind:>10}: {row['train_env_steps_per_s']:,.0f} env steps/s at {args.envs} envs "
             f"(epoch {row['epoch_s']:.2f} s; compile ~{row['compile_s']:.1f} s)",
             flush=True,
         )
-        timing.write_json(args.json, head, rows)
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from timing import header, write_json
+from timing import Results, header
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -79,8 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     extra = shlex.split(args.extra)
     head = header("preset_wall_time", preset=args.preset, extra=args.extra)
-    print(json.dumps(head), flush=True)
-    rows = []
+    results = Results(args.json, head)
     with tempfile.TemporaryDirectory(dir=args.workdir) as work:
         for task in args.tasks:
             cache = Path(work) / f"cache-{task}"  # empty: the first run compiles everything
@@ -88,10 +87,8 @@ def main(argv: list[str] | None = None) -> int:
                 run_dir = Path(work) / f"{task}-{cache_state}"
                 result = run_preset(task, args.preset, extra, run_dir, cache, args.timeout)
                 row = {"task": task, "preset": args.preset, "cache": cache_state, **result}
-                rows.append(row)
-                print(json.dumps(row), flush=True)
-    write_json(args.json, head, rows)
-    return 0 if all(r["error"] is None for r in rows) else 1
+                results.add(row)
+    return 0 if all(r["error"] is None for r in results.rows) else 1
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -24,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from render_throughput import CAMERA, _nudged, batched_data
-from timing import compile_timed, header, timed, write_json
+from timing import Results, compile_timed, header, timed
 
 from envs.primitives import primitives_xml
 from mvt_jax.render import RenderConfig, Renderer, raycast
@@ -105,8 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     carried = Renderer(model, dataclasses.replace(cfg, carry_surface=True))
     data = batched_data(model, args.worlds)
     head = header("render_stages", worlds=args.worlds, size=args.size, frames=args.frames)
-    print(json.dumps(head), flush=True)
-    rows = []
+    results = Results(args.json, head)
     for name, fn in stages(renderer, carried).items():
         if args.stages and name not in args.stages:
             continue
@@ -125,9 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             "run_s": run_s,
             "images_per_s": args.worlds * args.frames / run_s,
         }
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-    write_json(args.json, head, rows)
+        results.add(row)
     return 0
 
 

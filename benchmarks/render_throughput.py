@@ -22,7 +22,6 @@ A peer that cannot run says why in the output.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -34,7 +33,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 from mujoco import mjx  # noqa: E402
-from timing import compile_timed, header, peak_memory_bytes, timed, write_json  # noqa: E402
+from timing import Results, compile_timed, header, peak_memory_bytes, timed  # noqa: E402
 
 from envs.primitives import FREE_BODIES, primitives_xml  # noqa: E402
 from mvt_jax.render import RenderConfig, Renderer  # noqa: E402
@@ -161,8 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     model = mujoco.MjModel.from_xml_string(primitives_xml(numslices=28))
     visible = int(sum(g.geom_ids.size for g in Renderer(model).scene.groups))
     head = header("render_throughput", scene="envs/primitives.py", visible_geoms=visible)
-    print(json.dumps(head), flush=True)
-    rows = []
+    results = Results(args.json, head)
     for size in args.sizes:
         renderer = Renderer(model, RenderConfig(camera=CAMERA, height=size, width=size))
         gl = opengl_images_per_s(model, size, args.opengl_frames)
@@ -183,10 +181,8 @@ def main(argv: list[str] | None = None) -> int:
                             row["images_per_s"] / row["mjx_ray_depth_images_per_s"]
                         )
             row["peak_memory_bytes"] = peak_memory_bytes()
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            results.add(row)
             del data
-    write_json(args.json, head, rows)
     return 0
 
 

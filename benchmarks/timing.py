@@ -56,6 +56,22 @@ def write_json(path: Path | None, head: dict, rows: list[dict]) -> None:
         path.write_text(json.dumps({**head, "rows": rows}, indent=2))
 
 
+class Results:
+    """A benchmark's output as it comes: the header printed at once, each row printed when
+    added and the `--json` file rewritten with it, so partial results survive a time limit."""
+
+    def __init__(self, path: Path | None, head: dict):
+        self.path, self.head, self.rows = path, head, []
+        print(json.dumps(head), flush=True)
+        write_json(path, head, self.rows)
+
+    def add(self, row: dict) -> dict:
+        self.rows.append(row)
+        print(json.dumps(row), flush=True)
+        write_json(self.path, self.head, self.rows)
+        return row
+
+
 def solver_setting(text: str) -> tuple[int, int]:
     """'ITERATIONS/LS_ITERATIONS' (Newton iterations, line-search iterations) from --solver."""
     try:
