@@ -28,14 +28,30 @@ _EPS = 1e-9
 INF = jnp.inf
 
 
+# Vectors [..., 3] are combined by explicit sums of components, not jnp.sum over the last axis or
+# jnp.linalg.norm: a reduction is a fusion boundary for XLA on GPU (its result goes to memory),
+# while elementwise arithmetic fuses with whatever reads it.
 def rotate(mat, v):
     """R v for matrices [..., 3, 3] and vectors [..., 3] (elementwise: no tiny batched matmuls)."""
-    return jnp.sum(mat * v[..., None, :], axis=-1)
+    return jnp.stack([dot3(mat[..., j, :], v) for j in range(3)], axis=-1)
 
 
 def unrotate(mat, v):
     """R^T v for matrices [..., 3, 3] and vectors [..., 3]."""
-    return jnp.sum(mat * v[..., :, None], axis=-2)
+    return jnp.stack([dot3(mat[..., :, j], v) for j in range(3)], axis=-1)
+
+
+def dot3(a, b):
+    """a . b over the last axis (size 3) of broadcastable arrays."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def norm3(a):
+    return jnp.sqrt(dot3(a, a))
+
+
+def unit3(a):
+    return a / jnp.maximum(norm3(a), _EPS)[..., None]
 
 
 def _dot(a, b):
@@ -287,9 +303,7 @@ def cast(
                 best_n = tuple(jnp.where(closer, pk, bk) for pk, bk in pairs)
     if not normals:
         return best_t, best_id
-    world = jnp.stack(best_n, axis=-1)
-    unit = world / jnp.maximum(jnp.linalg.norm(world, axis=-1, keepdims=True), _EPS)
-    return best_t, best_id, unit
+    return best_t, best_id, unit3(jnp.stack(best_n, axis=-1))
 
 
 def lookup(table, ids, unrolled: bool | None = None):
@@ -357,8 +371,7 @@ def surface_normal(scene: sc.Scene, geom, point, xpos, xmat):
     local = ez
     for geom_type, n in cases.items():
         local = jnp.where((gtype == geom_type)[..., None], n, local)
-    world = rotate(mat, local)
-    return world / jnp.maximum(jnp.linalg.norm(world, axis=-1, keepdims=True), _EPS)
+    return unit3(rotate(mat, local))
 
 
 def _full_sizes(scene: sc.Scene) -> np.ndarray:

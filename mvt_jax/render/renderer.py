@@ -147,7 +147,7 @@ class Renderer:
         if normal is None:
             normal = raycast.surface_normal(scene, geom, point, pose.geom_xpos, pose.geom_xmat)
         # Face the viewer (the inside of a solid, seen from inside, is lit like its outside).
-        normal = jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
+        normal = jnp.where((raycast.dot3(normal, dirs) > 0)[..., None], -normal, normal)
         rgb = shading.shade(
             scene,
             self._lookup(scene.rgba[:, :3], geom),

@@ -25,17 +25,6 @@ def light_poses(lights: sc.Lights, xpos, xmat):
     return pos, xdir
 
 
-def light_directions(lights: sc.Lights, point, pos, xdir):
-    """Unit vectors from surface points [..., 3] towards each light and distances: [..., L, *]."""
-    to_light = pos - point[..., None, :]  # [..., L, 3]
-    dist = jnp.linalg.norm(to_light, axis=-1)
-    towards = to_light / jnp.maximum(dist, 1e-9)[..., None]
-    directional = jnp.asarray(lights.directional)[:, None]
-    towards = jnp.where(directional, -xdir / jnp.linalg.norm(xdir, axis=-1, keepdims=True), towards)
-    dist = jnp.where(jnp.asarray(lights.directional), jnp.inf, dist)
-    return towards, dist
-
-
 def shade(
     scene: sc.Scene,
     rgb,
@@ -50,41 +39,43 @@ def shade(
     shadows: bool,
 ):
     """RGB [..., 3] of hits of colour `rgb` [..., 3] and emission [...] at world `point`s with
-    unit `normal`s (misses: unused)."""
+    unit `normal`s (misses: unused).
+
+    The lights are few and static: one Python iteration each, every per-pixel quantity an
+    elementwise expression of components (raycast.dot3), so the whole shading fuses with the
+    cast on a GPU instead of writing [..., lights, 3] intermediates to memory."""
     lights = scene.lights
-    emission = emission[..., None]
     # The headlight shines from the camera along its view axis (-z), so l = +z of the camera.
-    head_l = cam_mat[:, 2]
+    lambert_head = jnp.maximum(raycast.dot3(normal, cam_mat[:, 2]), 0.0)
     light = (
         jnp.asarray(lights.headlight_ambient)
-        + jnp.asarray(lights.headlight_diffuse)
-        * (jnp.maximum(jnp.sum(normal * head_l, -1), 0.0)[..., None])
+        + jnp.asarray(lights.headlight_diffuse) * lambert_head[..., None]
     )
     if lights.ids.size:
         pos, xdir = light_poses(lights, body_xpos, body_xmat)
-        towards, dist = light_directions(lights, point, pos, xdir)
-        lambert = jnp.maximum(jnp.sum(normal[..., None, :] * towards, -1), 0.0)
-        # Spot cone: angle between the light's axis and the direction to the point.
-        axis = xdir / jnp.linalg.norm(xdir, axis=-1, keepdims=True)
-        cos_angle = jnp.sum(-towards * axis, -1)
-        spot = jnp.where(
-            cos_angle >= jnp.asarray(lights.cutoff_cos),
-            jnp.maximum(cos_angle, 0.0) ** jnp.asarray(lights.exponent),
-            0.0,
-        )
-        spot = jnp.where(jnp.asarray(lights.cutoff_cos) > -1.0, spot, 1.0)
-        att = jnp.asarray(lights.attenuation)
-        finite = jnp.where(jnp.isinf(dist), 0.0, dist)
-        attenuation = 1.0 / jnp.maximum(
-            att[:, 0] + att[:, 1] * finite + att[:, 2] * finite**2, 1e-6
-        )
-        attenuation = jnp.where(jnp.asarray(lights.directional), 1.0, attenuation)
-        visible = jnp.ones_like(lambert)
-        if shadows and lights.castshadow.any():
-            origin = point[..., None, :] + _SHADOW_OFFSET * normal[..., None, :]
-            t, _ = raycast.cast(scene.groups, origin, towards, xpos, xmat)
-            lit = t >= dist
-            visible = jnp.where(jnp.asarray(lights.castshadow), lit.astype(lambert.dtype), 1.0)
-        diffuse = (lambert * spot * attenuation * visible)[..., None] * jnp.asarray(lights.diffuse)
-        light = light + jnp.asarray(lights.ambient).sum(0) + diffuse.sum(-2)
-    return jnp.clip(rgb * light + emission * rgb, 0.0, 1.0)
+        axis = raycast.unit3(xdir)  # [L, 3]
+        light = light + jnp.asarray(lights.ambient).sum(0)
+        for i in range(lights.ids.size):
+            if lights.directional[i]:  # shines along its direction from infinitely far
+                towards = jnp.broadcast_to(-axis[i], point.shape)
+                dist, attenuation = jnp.inf, 1.0
+            else:
+                to_light = pos[i] - point
+                dist = raycast.norm3(to_light)
+                towards = to_light / jnp.maximum(dist, 1e-9)[..., None]
+                a0, a1, a2 = (float(c) for c in lights.attenuation[i])
+                attenuation = 1.0 / jnp.maximum(a0 + a1 * dist + a2 * dist * dist, 1e-6)
+            strength = jnp.maximum(raycast.dot3(normal, towards), 0.0) * attenuation
+            if lights.cutoff_cos[i] > -1.0:  # a spot: the cone around its axis
+                cos_angle = -raycast.dot3(towards, axis[i])
+                strength *= jnp.where(
+                    cos_angle >= lights.cutoff_cos[i],
+                    jnp.maximum(cos_angle, 0.0) ** float(lights.exponent[i]),
+                    0.0,
+                )
+            if shadows and lights.castshadow[i]:
+                origin = point + _SHADOW_OFFSET * normal
+                t, _ = raycast.cast(scene.groups, origin, towards, xpos, xmat)
+                strength *= (t >= dist).astype(strength.dtype)
+            light = light + strength[..., None] * jnp.asarray(lights.diffuse[i])
+    return jnp.clip(rgb * light + emission[..., None] * rgb, 0.0, 1.0)
