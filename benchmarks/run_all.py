@@ -47,7 +47,9 @@ PROFILES = {
         "group_env_throughput.py": "--worlds 256 1024 4096 16384 65536 --steps 100 --reps 5",
         "group_compile_probe.py": "--worlds 1024",
         "render_throughput.py": "--worlds 256 1024 4096 16384 --sizes 64 128",
-        "peg_env_throughput.py": "--worlds 256 1024 4096 16384 --shapes square",
+        "peg_env_throughput.py": (
+            "--worlds 256 1024 4096 16384 --shapes square triangle hexagon round semicircle"
+        ),
         "peg_heuristic_success.py": "--shapes square triangle hexagon round semicircle",
         "peg_pretrain_throughput.py": "--sizes 64 128 --batch 64 --steps 20 --torch-compile",
         "device_scaling.py": "",  # 1, 2, 4 ... every visible GPU
