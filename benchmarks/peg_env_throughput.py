@@ -31,14 +31,13 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from mujoco import rollout  # noqa: E402
-from timing import (  # noqa: E402
+import gl_backend  # sets MUJOCO_GL; before mujoco (isort keeps it there: g < m)
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import rollout
+from timing import (
     Results,
     add_solver_argument,
     compile_timed,
@@ -47,7 +46,7 @@ from timing import (  # noqa: E402
     timed,
 )
 
-from envs.peg_insertion import PegConfig, PegInsertion  # noqa: E402
+from envs.peg_insertion import PegConfig, PegInsertion
 
 
 def random_action_steps(
@@ -148,6 +147,8 @@ def c_mujoco_physics(env: PegInsertion, worlds: int, steps: int, pressing: bool 
 
 
 def opengl_rgbd(env: PegInsertion, size: int, frames: int) -> dict:
+    if why := gl_backend.unavailable():
+        return {"opengl_error": why}
     try:
         model, data = env.mj_model, mujoco.MjData(env.mj_model)
         data.qpos[2] = env.config.hole_depth + 0.03 + env.tip_offset

@@ -27,18 +27,17 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import gl_backend  # sets MUJOCO_GL; before mujoco (isort keeps it there: g < m)
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+from timing import Results, compile_timed, header, peak_memory_bytes, timed
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-from mujoco import mjx  # noqa: E402
-from timing import Results, compile_timed, header, peak_memory_bytes, timed  # noqa: E402
-
-from envs.primitives import FREE_BODIES, primitives_xml  # noqa: E402
-from mvt_jax.render import RenderConfig, Renderer  # noqa: E402
-from mvt_jax.render.camera import pixel_rays  # noqa: E402
-from mvt_jax.render.renderer import scene_poses  # noqa: E402
+from envs.primitives import FREE_BODIES, primitives_xml
+from mvt_jax.render import RenderConfig, Renderer
+from mvt_jax.render.camera import pixel_rays
+from mvt_jax.render.renderer import scene_poses
 
 CAMERA = "side"
 
@@ -105,6 +104,8 @@ def mjx_ray_depth(model: mujoco.MjModel, size: int, frames: int):
 
 
 def opengl_images_per_s(model: mujoco.MjModel, size: int, frames: int) -> dict:
+    if why := gl_backend.unavailable():
+        return {"opengl_error": why}
     try:
         data = mujoco.MjData(model)
         mujoco.mj_forward(model, data)
