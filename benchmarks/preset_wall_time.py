@@ -12,12 +12,13 @@ seconds from the run's `metrics.jsonl` timing record (compiles included), and th
 evaluation from `eval.json` (group: each policy's ratio to perfect; peg: each policy's share
 inserted at the end). `--extra` passes more train.py arguments (one string, e.g.
 "--config.ppo.num_timesteps=1000000"). A run that fails is a row with its exit status and the
-tail of its output.
+tail of its output. `--workdir DIR` keeps the run folders (DIR/<task>-cold, -warm) and caches.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shlex
@@ -74,13 +75,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--extra", default="", help="more train.py arguments, one string")
     parser.add_argument("--no-warm", action="store_true", help="the cold run only")
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds per run")
-    parser.add_argument("--workdir", type=Path, help="where run folders and caches go (temp)")
+    parser.add_argument(
+        "--workdir", type=Path, help="keep the run folders and caches here (default: a temp dir)"
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     extra = shlex.split(args.extra)
+    earlier = [*args.workdir.glob("*-cold"), *args.workdir.glob("cache-*")] if args.workdir else []
+    if earlier:  # a cold run must start from nothing
+        parser.error(f"{args.workdir} holds earlier runs; give a new --workdir")
     head = header("preset_wall_time", preset=args.preset, extra=args.extra)
     results = Results(args.json, head)
-    with tempfile.TemporaryDirectory(dir=args.workdir) as work:
+    keep = args.workdir is not None
+    with contextlib.nullcontext(args.workdir) if keep else tempfile.TemporaryDirectory() as work:
         for task in args.tasks:
             cache = Path(work) / f"cache-{task}"  # empty: the first run compiles everything
             for cache_state in ("cold",) if args.no_warm else ("cold", "warm"):
