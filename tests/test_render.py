@@ -343,8 +343,10 @@ def test_lights_follow_their_bodies():
     np.testing.assert_allclose(xdir, data.light_xdir, atol=1e-6)
 
 
-def test_unrolled_and_reduced_nearest_hit_agree(still_life):
-    """The GPU path (unrolled running minimum) picks the same hits as the CPU path (argmin)."""
+@pytest.fixture(scope="module")
+def side_rays(still_life):
+    """(scene, cast arguments: camera position, ray directions, geom poses) of the side camera
+    at 32x32."""
     from mvt_jax.render import raycast
 
     model, data = still_life
@@ -352,7 +354,14 @@ def test_unrolled_and_reduced_nearest_hit_agree(still_life):
     poses, scene = scene_poses(data), renderer.scene
     cam = scene.camera_id
     dirs = raycast.rotate(poses.cam_xmat[cam], renderer.rays)
-    args = (poses.cam_xpos[cam], dirs, poses.geom_xpos, poses.geom_xmat)
+    return scene, (poses.cam_xpos[cam], dirs, poses.geom_xpos, poses.geom_xmat)
+
+
+def test_unrolled_and_reduced_nearest_hit_agree(side_rays):
+    """The GPU path (unrolled running minimum) picks the same hits as the CPU path (argmin)."""
+    from mvt_jax.render import raycast
+
+    scene, args = side_rays
     t_gpu, g_gpu = jax.jit(lambda *a: raycast.cast(scene.groups, *a, unrolled=True))(*args)
     t_cpu, g_cpu = jax.jit(lambda *a: raycast.cast(scene.groups, *a, unrolled=False))(*args)
     np.testing.assert_array_equal(g_gpu, g_cpu)
@@ -361,17 +370,12 @@ def test_unrolled_and_reduced_nearest_hit_agree(still_life):
 
 
 @pytest.mark.parametrize("unrolled", [False, True])
-def test_carried_normals_equal_the_looked_up_ones(still_life, unrolled):
+def test_carried_normals_equal_the_looked_up_ones(side_rays, unrolled):
     """cast(normals=True) carries each hit's normal beside its hit test (GPU path: unrolled
     selects; CPU path: argmin and take) and gives surface_normal's normals, on every type."""
     from mvt_jax.render import raycast
 
-    model, data = still_life
-    renderer = Renderer(model, RenderConfig(camera="side", height=32, width=32))
-    poses, scene = scene_poses(data), renderer.scene
-    cam = scene.camera_id
-    dirs = raycast.rotate(poses.cam_xmat[cam], renderer.rays)
-    args = (poses.cam_xpos[cam], dirs, poses.geom_xpos, poses.geom_xmat)
+    scene, args = side_rays
 
     @jax.jit
     def both(*a):
