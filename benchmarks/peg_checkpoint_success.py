@@ -33,12 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
-    cfg, representations, policies = peg_pipeline.load_run(args.run_dir)
-    trained = [  # finished or not
-        n
-        for n in peg_pipeline.policy_names(cfg)
-        if ppo.checkpoints(args.run_dir / "ppo" / n) or n in policies
-    ]
+    cfg, representations, _ = peg_pipeline.load_run(args.run_dir)
+    names = peg_pipeline.policy_names(cfg)
+    trained = [n for n in names if ppo.checkpoints(args.run_dir / "ppo" / n)]  # finished or not
     name = args.policy or next(iter(trained), None)
     if name not in trained:
         parser.error(f"{args.run_dir} has no PPO checkpoints of {name!r}; it has {trained}")
@@ -53,12 +50,9 @@ def main(argv: list[str] | None = None) -> int:
         args.json, header("peg_checkpoint_success", run_dir=str(args.run_dir), policy=name)
     )
     scored = {"heuristic": lambda state, key: heuristic_action(env, state)}
+    run_cfg = peg_pipeline.policy_ppo_config(cfg, name)
     for step, path in found:  # the run's policy network with each checkpoint's params
-        if name in policies:
-            act = ppo.load_policy(policies[name], checkpoint=path)[0]
-        else:
-            run_cfg = peg_pipeline.policy_ppo_config(cfg, name)
-            act = ppo.load_checkpoint_policy(path, run_cfg, wrapped)[0]
+        act = ppo.load_checkpoint_policy(path, run_cfg, wrapped)[0]
         scored[str(step)] = lambda state, key, act=act: act(wrapped.observe(state.obs), key)
     rates = peg_pipeline.success_rates(env, scored, args.episodes, args.steps, cfg.seed + 1)
     for key, rate in rates.items():

@@ -103,8 +103,8 @@ _GPU_PPO = ppo.PPOConfig(
     learning_rate=3e-4,
     num_evals=5,
     num_eval_envs=256,
-    # brax's in-training evaluations cost ~30 s of compile at this size; the evaluate stage
-    # scores the policy anyway.
+    # brax's in-training evaluations took ~30 s of PPO's 76 s here (RESULTS.md, session 13);
+    # the evaluate stage scores the policy anyway.
     run_evals=False,
 )
 PRESETS = {
