@@ -224,16 +224,17 @@ PRESETS = {
         data=peg_data.PegDataConfig(num_episodes=1024, episode_length=100, parallel_episodes=1024),
         representation=_representation(batch_size=256, epochs=10),
         representations=("episode_contrast",),
-        # 20,480 env steps per PPO iteration, ~146 iterations: on CPU the latent policy needed
-        # 100-200 (4,096 envs x batch 512 x 32 would be 163,840 per iteration, 12 in 2M steps).
-        # The last quarter at 3e-4: at a fixed 1e-3 the peg policy peaked, then fell on CPU
-        # (RESULTS.md, session 12); on the H200 it had not fallen by 2.4M (session 13).
+        # 20,480 env steps per PPO iteration (one 10-step unroll of 2,048 envs), ~117
+        # iterations: on CPU the latent policy needed 100-200. The H200 run of session 13 had
+        # 1,024 envs (two unrolls per iteration: the same samples and gradient steps); 2,048
+        # halves the rollout time, which the physics bounds at 1,024 worlds (RESULTS.md, peg
+        # env). A fixed 1e-3: there it inserted 31 of 32 at 2.13M and 2.40M steps and had not
+        # fallen (the CPU runs' late fall is what ppo.late_learning_rate is for).
         ppo=peg_ppo_config(
-            num_timesteps=3_000_000,
-            num_envs=1024,
+            num_timesteps=2_400_000,
+            num_envs=2048,
             batch_size=256,
             num_minibatches=8,
-            late_learning_rate=3e-4,
             num_evals=10,
             num_eval_envs=256,
         ),
