@@ -200,48 +200,63 @@ def _group_hits(group: sc.TypeGroup, origin, direction, xpos, xmat):
     return _HIT[group.geom_type](o, d, size), o, d
 
 
-def _group_normals(group: sc.TypeGroup, o, d, t, xmat):
-    """World-frame surface normals (3 components [..., n], not unit) where each ray meets each
-    geom of the group, t from _group_hits (misses give finite garbage the caller discards).
+def _local_normal(kind: int, x, size, faces):
+    """Surface normal (3 components, geom frame, not unit) at points x (3 components) on geoms
+    of type `kind` (static, so only its own formula is traced), size: 3 components (unused for
+    meshes), faces: the convex mesh's planes as rows (n0, n1, n2, c), all broadcast against x.
 
-    The group's type is static, so only its own formula runs, elementwise on the same [..., n]
-    columns as its hit test (the same cases as surface_normal, which gathers per pixel)."""
-    t = jnp.where(jnp.isfinite(t), t, 0.0)
-    x = _axpy(t, d, o)  # the hit point in each geom's frame
-    size = tuple(jnp.asarray(group.size[:, k]) for k in range(3))
+    The one formula per type for both callers: `cast` evaluates it on the [..., n] columns of a
+    group's hit test, surface_normal on each pixel's winning geom."""
     zero, one = jnp.zeros_like(x[0]), jnp.ones_like(x[0])
-    kind = group.geom_type
     if kind == sc.PLANE:
-        local = (zero, zero, one)
-    elif kind == sc.SPHERE:
-        local = x
-    elif kind == sc.ELLIPSOID:
-        local = tuple(xk / jnp.maximum(sk, _EPS) ** 2 for xk, sk in zip(x, size, strict=True))
-    elif kind == sc.CAPSULE:
-        local = (x[0], x[1], x[2] - jnp.clip(x[2], -size[1], size[1]))
-    elif kind == sc.CYLINDER:
+        return zero, zero, one
+    if kind == sc.SPHERE:
+        return x
+    if kind == sc.ELLIPSOID:
+        return tuple(xk / jnp.maximum(sk, _EPS) ** 2 for xk, sk in zip(x, size, strict=True))
+    if kind == sc.CAPSULE:
+        return x[0], x[1], x[2] - jnp.clip(x[2], -size[1], size[1])
+    if kind == sc.CYLINDER:
         radial = jnp.sqrt(x[0] ** 2 + x[1] ** 2) / jnp.maximum(size[0], _EPS)
         on_cap = jnp.abs(x[2]) / jnp.maximum(size[1], _EPS) > radial
-        local = (
+        return (
             jnp.where(on_cap, 0.0, x[0]),
             jnp.where(on_cap, 0.0, x[1]),
             jnp.where(on_cap, jnp.sign(x[2]), 0.0),
         )
-    elif kind == sc.BOX:
+    if kind == sc.BOX:
+        # The face is the axis of largest |x_k| / size_k: comparisons, not an argmax (XLA's
+        # variadic reductions are slow on GPU, see `cast`).
         r = tuple(jnp.abs(xk) / jnp.maximum(sk, _EPS) for xk, sk in zip(x, size, strict=True))
         on_x = (r[0] >= r[1]) & (r[0] >= r[2])
         on_y = ~on_x & (r[1] >= r[2])
         on_z = ~on_x & ~on_y
         faces = (on_x, on_y, on_z)
-        local = tuple(jnp.where(on, jnp.sign(xk), 0.0) for on, xk in zip(faces, x, strict=True))
-    else:  # a convex mesh: the face whose plane the point lies on (largest n . x - c)
-        best, local = -INF, (zero, zero, one)
-        for f in range(group.planes.shape[1]):
-            n = tuple(jnp.asarray(group.planes[:, f, k]) for k in range(3))
-            score = _dot(x, n) - jnp.asarray(group.planes[:, f, 3])
-            better = score > best
-            best = jnp.where(better, score, best)
-            local = tuple(jnp.where(better, nk, lk) for nk, lk in zip(n, local, strict=True))
+        return tuple(jnp.where(on, jnp.sign(xk), 0.0) for on, xk in zip(faces, x, strict=True))
+    # A convex mesh: the face whose plane the point lies on (largest n . x - c), by a running
+    # comparison over its few faces, no gather and no argmax.
+    best, local = -INF, (zero, zero, one)
+    for n0, n1, n2, c in faces:
+        score = x[0] * n0 + x[1] * n1 + x[2] * n2 - c
+        better = score > best
+        best = jnp.where(better, score, best)
+        local = tuple(jnp.where(better, nk, lk) for nk, lk in zip((n0, n1, n2), local, strict=True))
+    return local
+
+
+def _group_normals(group: sc.TypeGroup, o, d, t, xmat):
+    """World-frame surface normals (3 components [..., n], not unit) where each ray meets each
+    geom of the group, t from _group_hits (misses give finite garbage the caller discards)."""
+    t = jnp.where(jnp.isfinite(t), t, 0.0)
+    x = _axpy(t, d, o)  # the hit point in each geom's frame
+    size = tuple(jnp.asarray(group.size[:, k]) for k in range(3))
+    faces = ()
+    if group.geom_type == sc.MESH:  # face f's plane, one column per geom
+        faces = [
+            tuple(jnp.asarray(group.planes[:, f, k]) for k in range(4))
+            for f in range(group.planes.shape[1])
+        ]
+    local = _local_normal(group.geom_type, x, size, faces)
     mat = xmat[group.geom_ids]  # [n, 3, 3]: world = R local
     return tuple(sum(mat[:, j, k] * local[k] for k in range(3)) for j in range(3))
 
@@ -324,54 +339,31 @@ def lookup(table, ids, unrolled: bool | None = None):
 
 
 def surface_normal(scene: sc.Scene, geom, point, xpos, xmat):
-    """Unit world-frame normals at world points on geoms `geom` [...] (any id for a miss)."""
+    """Unit world-frame normals at world points on geoms `geom` [...] (any id for a miss).
+
+    Each type present in the scene evaluates its formula for every pixel and a select keeps the
+    pixel's own (a mesh's planes are static per geom: one formula per mesh geom)."""
     g = jnp.maximum(geom, 0)
     mat = xmat[g]  # [..., 3, 3]
     x = unrotate(mat, point - xpos[g])  # geom frame
+    xs = tuple(x[..., k] for k in range(3))
     size = jnp.asarray(_full_sizes(scene))[g]
+    sizes = tuple(size[..., k] for k in range(3))
     gtype = jnp.asarray(scene.geom_type)[g]
-    zero = jnp.zeros_like(x[..., 0])
-    ez = jnp.stack([zero, zero, jnp.ones_like(zero)], axis=-1)
-    capsule_axis = jnp.clip(x[..., 2], -size[..., 1], size[..., 1])
-    capsule = x - jnp.stack([zero, zero, capsule_axis], axis=-1)
-    radial = jnp.sqrt(x[..., 0] ** 2 + x[..., 1] ** 2) / jnp.maximum(size[..., 0], _EPS)
-    on_cap = jnp.abs(x[..., 2]) / jnp.maximum(size[..., 1], _EPS) > radial
-    cylinder = jnp.where(
-        on_cap[..., None], ez * jnp.sign(x[..., 2:3]), x * jnp.array([1.0, 1.0, 0.0])
-    )
-    # The box face is the axis of largest |x_k| / size_k: comparisons, not an argmax (XLA's
-    # variadic reductions are slow on GPU, see `cast`).
-    r = jnp.abs(x) / jnp.maximum(size, _EPS)
-    on_x = (r[..., 0] >= r[..., 1]) & (r[..., 0] >= r[..., 2])
-    on_y = ~on_x & (r[..., 1] >= r[..., 2])
-    box = jnp.stack([on_x, on_y, ~on_x & ~on_y], axis=-1).astype(x.dtype) * jnp.sign(x)
-    cases = {
-        sc.PLANE: ez,
-        sc.SPHERE: x,
-        sc.ELLIPSOID: x / jnp.maximum(size, _EPS) ** 2,
-        sc.CAPSULE: capsule,
-        sc.CYLINDER: cylinder,
-        sc.BOX: box,
-    }
+    zero = jnp.zeros_like(xs[0])
+    local = (zero, zero, jnp.ones_like(zero))
+
+    def keep(where, n):
+        return tuple(jnp.where(where, nk, lk) for nk, lk in zip(n, local, strict=True))
+
     for group in scene.groups:
         if group.geom_type != sc.MESH:
+            local = keep(gtype == group.geom_type, _local_normal(group.geom_type, xs, sizes, ()))
             continue
-        # The hit face is the plane the point lies on (largest n . x - c). The planes are static
-        # per mesh geom: a few comparisons per pixel, no per-pixel gather and no argmax.
-        mesh_normal = ez
         for geom_id, planes in zip(group.geom_ids, group.planes, strict=True):
-            best, normal = -INF, ez
-            for n0, n1, n2, c in planes:
-                score = x[..., 0] * n0 + x[..., 1] * n1 + x[..., 2] * n2 - c
-                better = score > best
-                best = jnp.where(better, score, best)
-                normal = jnp.where(better[..., None], jnp.array([n0, n1, n2], x.dtype), normal)
-            mesh_normal = jnp.where((geom == geom_id)[..., None], normal, mesh_normal)
-        cases[sc.MESH] = mesh_normal
-    local = ez
-    for geom_type, n in cases.items():
-        local = jnp.where((gtype == geom_type)[..., None], n, local)
-    return unit3(rotate(mat, local))
+            faces = [tuple(float(v) for v in row) for row in planes]
+            local = keep(geom == geom_id, _local_normal(sc.MESH, xs, sizes, faces))
+    return unit3(rotate(mat, jnp.stack(local, axis=-1)))
 
 
 def _full_sizes(scene: sc.Scene) -> np.ndarray:
