@@ -140,7 +140,9 @@ def test_ft_encoder_is_causal():
         MultimodalConfig(modalities=("depth", "ft", "proprio")),
         MultimodalConfig(fusion="deterministic"),
         MultimodalConfig(scene_depth_size=16),
-        MultimodalConfig(insertion_head=True, reward_head=True, episode_contrast=True),
+        MultimodalConfig(
+            insertion_head=True, reward_head=True, episode_contrast=True, pairing_hidden=(16,)
+        ),
     ],
     ids=["full", "no-rgb", "deterministic", "scene-depth", "new-heads"],
 )
@@ -152,6 +154,8 @@ def test_model_outputs_and_ablations(peg_data, cfg):
     assert out["z"].shape == (3, cfg.latent_dim)
     assert out["contact_logit"].shape == (3,) and out["ee_next"].shape == (3, 4)
     assert ("flow" in out) == ("rgb" in cfg.modalities)
+    assert out["paired_logit"].shape == out["unpaired_logit"].shape == (3,)
+    assert ("dense0" in params["pairing"]) == bool(cfg.pairing_hidden)  # else a linear head
     loss, metrics = representation_loss(model, LossWeights())(params, batch, jax.random.PRNGKey(3))
     assert np.isfinite(float(loss))
     assert ("loss/kl" in metrics) == (cfg.fusion == "poe")
@@ -167,6 +171,11 @@ def test_model_outputs_and_ablations(peg_data, cfg):
     a = model.apply({"params": params}, batch)["z"]
     b = model.apply({"params": params}, batch)["z"]
     np.testing.assert_array_equal(a, b)
+
+
+def test_a_pairing_head_without_width_is_refused():
+    with pytest.raises(ValueError, match="pairing_hidden"):
+        MultimodalConfig(pairing_hidden=(0,)).validate()
 
 
 def test_scene_depth_target_is_the_mean_pooled_depth_and_bad_sizes_are_refused():

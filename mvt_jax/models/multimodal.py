@@ -66,6 +66,10 @@ class MultimodalConfig:
     # hole is what stays, so z must carry it. No reward or simulator label at all.
     episode_contrast: bool = False
     contrast_temperature: float = 0.1
+    # Hidden widths of the pairing head; () is the papers' linear head on z. A linear logit
+    # cannot say whether the image's and the proprio's positions disagree: with the fused z
+    # holding both, "disagree" is |a - b| large, not a half-space.
+    pairing_hidden: tuple[int, ...] = ()
 
     def validate(self) -> None:
         # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
@@ -80,6 +84,9 @@ class MultimodalConfig:
             "model.objective: self_supervised|reconstruction",
         )
         require(self.contrast_temperature > 0, "model.contrast_temperature must be > 0")
+        require(
+            all(w >= 1 for w in self.pairing_hidden), "model.pairing_hidden widths must be >= 1"
+        )
         require(self.ft_window == 32, "the F/T encoder's five stride-2 convs expect 32 readings")
         if self.scene_depth_size:
             require(
@@ -237,7 +244,7 @@ class MultimodalModel(nn.Module):
             return
         self.action = MLP((32, 32))
         self.joint = MLP((128, 128))
-        self.pairing = nn.Dense(1)
+        self.pairing = MLP(cfg.pairing_hidden, 1) if cfg.pairing_hidden else nn.Dense(1)
         self.contact = nn.Dense(1)
         self.ee = MLP((64, 32), 4)
         if cfg.scene_depth_size:
