@@ -88,26 +88,13 @@ def stages(renderer: Renderer, carried: Renderer):
     }
 
 
-STAGE_NAMES = (
-    "depth",
-    "cast",
-    "cast+normals",
-    "cast+normals-carried",
-    "render",
-    "render-carried",
-    "render+flow",
-)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--worlds", type=int, default=4096)
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--frames", type=int, default=10)
     parser.add_argument("--reps", type=int, default=5)
-    parser.add_argument(
-        "--stages", nargs="+", choices=STAGE_NAMES, help="a subset of the stages (default: all)"
-    )
+    parser.add_argument("--stages", nargs="+", help="a subset of the stages (default: all)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
 
@@ -115,11 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     cfg = RenderConfig(camera=CAMERA, height=args.size, width=args.size)
     renderer = Renderer(model, cfg)
     carried = Renderer(model, dataclasses.replace(cfg, carry_surface=True))
+    named = stages(renderer, carried)
+    unknown = sorted(set(args.stages or ()) - set(named))
+    if unknown:  # before anything is compiled
+        parser.error(f"unknown stages {unknown}; choose from {list(named)}")
     data = batched_data(model, args.worlds)
     head = header("render_stages", worlds=args.worlds, size=args.size, frames=args.frames)
     results = Results(args.json, head)
-    named = stages(renderer, carried)
-    assert tuple(named) == STAGE_NAMES, "keep STAGE_NAMES in step with stages()"
     for name, fn in named.items():
         if args.stages and name not in args.stages:
             continue

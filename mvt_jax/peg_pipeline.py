@@ -226,10 +226,11 @@ PRESETS = {
         representations=("episode_contrast",),
         # 20,480 env steps per PPO iteration (one 10-step unroll of 2,048 envs), ~117
         # iterations: on CPU the latent policy needed 100-200. The H200 run of session 13 had
-        # 1,024 envs (two unrolls per iteration: the same samples and gradient steps); 2,048
-        # halves the rollout time, which the physics bounds at 1,024 worlds (RESULTS.md, peg
-        # env). A fixed 1e-3: there it inserted 31 of 32 at 2.13M and 2.40M steps and had not
-        # fallen (the CPU runs' late fall is what ppo.late_learning_rate is for).
+        # 1,024 envs (two unrolls per iteration: the same samples and gradient steps); at 1,024
+        # worlds the physics bounds the rollout (RESULTS.md, peg env), so 2,048 should take
+        # about half the rollout time (not yet measured in PPO). A fixed 1e-3: there it inserted
+        # 31 of 32 at 2.13M and 2.40M steps and had not fallen (the CPU runs' late fall is what
+        # ppo.late_learning_rate is for).
         ppo=peg_ppo_config(
             num_timesteps=2_400_000,
             num_envs=2048,

@@ -244,6 +244,7 @@ class MultimodalModel(nn.Module):
             return
         self.action = MLP((32, 32))
         self.joint = MLP((128, 128))
+        # A bare Dense for the linear head keeps saved representations' parameter names.
         self.pairing = MLP(cfg.pairing_hidden, 1) if cfg.pairing_hidden else nn.Dense(1)
         self.contact = nn.Dense(1)
         self.ee = MLP((64, 32), 4)

@@ -236,11 +236,11 @@ def _local_normal(kind: int, x, size, faces):
     # A convex mesh: the face whose plane the point lies on (largest n . x - c), by a running
     # comparison over its few faces, no gather and no argmax.
     best, local = -INF, (zero, zero, one)
-    for n0, n1, n2, c in faces:
-        score = x[0] * n0 + x[1] * n1 + x[2] * n2 - c
+    for *n, c in faces:
+        score = _dot(x, n) - c
         better = score > best
         best = jnp.where(better, score, best)
-        local = tuple(jnp.where(better, nk, lk) for nk, lk in zip((n0, n1, n2), local, strict=True))
+        local = tuple(jnp.where(better, nk, lk) for nk, lk in zip(n, local, strict=True))
     return local
 
 
