@@ -21,6 +21,7 @@ from mvt_jax.models.multimodal import (
     LossWeights,
     MultimodalConfig,
     MultimodalModel,
+    expert_disagreement,
     product_of_experts,
     representation_loss,
 )
@@ -117,6 +118,10 @@ def test_product_of_experts_hand_computed():
     # Precisions 1 (prior, mean 0) + 1 + 2 = 4; mean (0 + 1 * 1 + 2 * 3) / 4.
     np.testing.assert_allclose(var, 0.25)
     np.testing.assert_allclose(mean, 7.0 / 4.0)
+    # The pairing head's disagreement: (1 - 7/4)^2 / 1 + (3 - 7/4)^2 / 0.5 = 9/16 + 50/16.
+    np.testing.assert_allclose(expert_disagreement(means, variances, mean), np.log1p(59 / 16))
+    agreeing = jnp.array([[[2.0]], [[2.0]]])
+    np.testing.assert_allclose(expert_disagreement(agreeing, variances, 2.0), 0.0)
 
 
 def test_ft_encoder_is_causal():
@@ -141,7 +146,11 @@ def test_ft_encoder_is_causal():
         MultimodalConfig(fusion="deterministic"),
         MultimodalConfig(scene_depth_size=16),
         MultimodalConfig(
-            insertion_head=True, reward_head=True, episode_contrast=True, pairing_hidden=(16,)
+            insertion_head=True,
+            reward_head=True,
+            episode_contrast=True,
+            pairing_hidden=(16,),
+            pairing_disagreement=True,
         ),
     ],
     ids=["full", "no-rgb", "deterministic", "scene-depth", "new-heads"],
@@ -176,6 +185,8 @@ def test_model_outputs_and_ablations(peg_data, cfg):
 def test_a_pairing_head_without_width_is_refused():
     with pytest.raises(ValueError, match="pairing_hidden"):
         MultimodalConfig(pairing_hidden=(0,)).validate()
+    with pytest.raises(ValueError, match="pairing_disagreement"):
+        MultimodalConfig(fusion="deterministic", pairing_disagreement=True).validate()
 
 
 def test_scene_depth_target_is_the_mean_pooled_depth_and_bad_sizes_are_refused():

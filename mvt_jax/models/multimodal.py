@@ -70,6 +70,12 @@ class MultimodalConfig:
     # cannot say whether the image's and the proprio's positions disagree: with the fused z
     # holding both, "disagree" is |a - b| large, not a half-space.
     pairing_hidden: tuple[int, ...] = ()
+    # Not in the papers (False: their head on z alone): the pairing head also reads how far the
+    # experts' means lie from their product, log1p(sum_e precision_e * (mean_e - mean)^2) per
+    # latent dimension. The precision-weighted mean of disagreeing experts looks like the z of
+    # some position in between, so z alone hides the very thing pairing asks about; this
+    # statistic is what the product throws away (the exponent of the experts' agreement).
+    pairing_disagreement: bool = False
 
     def validate(self) -> None:
         # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
@@ -86,6 +92,10 @@ class MultimodalConfig:
         require(self.contrast_temperature > 0, "model.contrast_temperature must be > 0")
         require(
             all(w >= 1 for w in self.pairing_hidden), "model.pairing_hidden widths must be >= 1"
+        )
+        require(
+            not self.pairing_disagreement or (self.fusion == "poe" and len(self.modalities) >= 2),
+            "model.pairing_disagreement needs fusion=poe and at least two modalities",
         )
         require(self.ft_window == 32, "the F/T encoder's five stride-2 convs expect 32 readings")
         if self.scene_depth_size:
@@ -159,6 +169,13 @@ def product_of_experts(means: jax.Array, variances: jax.Array) -> tuple[jax.Arra
     total = 1.0 + jnp.sum(precision, axis=0)  # the prior expert adds precision 1, mean 0
     variance = 1.0 / total
     return variance * jnp.sum(means * precision, axis=0), variance
+
+
+def expert_disagreement(means: jax.Array, variances: jax.Array, mean: jax.Array) -> jax.Array:
+    """log1p(sum_e (mean_e - mean)^2 / variance_e) [B, Z]: how far the experts [E, B, Z] lie from
+    their product's mean. Zero when they all agree; the prior expert is left out (it is no
+    modality)."""
+    return jnp.log1p(jnp.sum(jnp.square(means - mean) / variances, axis=0))
 
 
 class FlowDecoder(nn.Module):
@@ -258,7 +275,8 @@ class MultimodalModel(nn.Module):
             self.episode_embed = MLP((128,), 64)
 
     def encode(self, batch, rng, ft=None, proprio=None):
-        """-> (z, mean, variance, rgb skips). ft / proprio override the batch's (pairing)."""
+        """-> (z, mean, variance, rgb skips, pairing input). ft / proprio override the batch's
+        (pairing)."""
         cfg = self.config
         feats, skips = {}, None
         if "rgb" in cfg.modalities:
@@ -271,17 +289,22 @@ class MultimodalModel(nn.Module):
             feats["proprio"] = self.proprio(batch["proprio"] if proprio is None else proprio)
         if cfg.fusion == "deterministic":
             z = self.fuse(jnp.concatenate([feats[m] for m in cfg.modalities], axis=-1))
-            return z, z, jnp.zeros_like(z), skips
+            return z, z, jnp.zeros_like(z), skips, z
         stacked = jnp.stack([feats[m] for m in cfg.modalities])  # [E, B, 2z]
         means, raw = jnp.split(stacked, 2, axis=-1)
-        mean, variance = product_of_experts(means, nn.softplus(raw) + _VAR_FLOOR)
+        expert_variances = nn.softplus(raw) + _VAR_FLOOR
+        mean, variance = product_of_experts(means, expert_variances)
         z = mean if rng is None else mean + jnp.sqrt(variance) * jax.random.normal(rng, mean.shape)
-        return z, mean, variance, skips
+        pairing_input = z
+        if cfg.pairing_disagreement:
+            spread = expert_disagreement(means, expert_variances, mean)
+            pairing_input = jnp.concatenate([z, spread], axis=-1)
+        return z, mean, variance, skips, pairing_input
 
     def __call__(self, batch, rng=None):
         """Heads for a batch. rng None: z is the posterior mean (evaluation, frozen policy)."""
         k_paired, k_unpaired = (None, None) if rng is None else jax.random.split(rng)
-        z, mean, variance, skips = self.encode(batch, k_paired)
+        z, mean, variance, skips, pairing_input = self.encode(batch, k_paired)
         if self.config.objective == "reconstruction":
             decoded = self.decoder(z, batch)
             return {"z": z, "mean": mean, "variance": variance, "recon": decoded}
@@ -290,7 +313,7 @@ class MultimodalModel(nn.Module):
             "z": z,
             "mean": mean,
             "variance": variance,
-            "paired_logit": self.pairing(z)[:, 0],
+            "paired_logit": self.pairing(pairing_input)[:, 0],
             "contact_logit": self.contact(feature)[:, 0],
             "ee_next": self.ee(feature),
         }
@@ -309,8 +332,8 @@ class MultimodalModel(nn.Module):
                 z_p = self.encode(batch["partner"], k_partner)[0]
                 out["partner_embedding"] = _unit(self.episode_embed(z_p))
         if "unpaired_ft" in batch:
-            z_u = self.encode(batch, k_unpaired, batch["unpaired_ft"], batch["unpaired_proprio"])[0]
-            out["unpaired_logit"] = self.pairing(z_u)[:, 0]
+            unpaired = self.encode(batch, k_unpaired, batch["unpaired_ft"], batch["unpaired_proprio"])
+            out["unpaired_logit"] = self.pairing(unpaired[4])[:, 0]
         return out
 
 
