@@ -53,7 +53,8 @@ ABLATIONS: dict[str, Callable] = {
     "full": lambda r: r,
     "no_haptics": _without("ft"),
     "no_vision": _without("rgb", "depth"),
-    "deterministic": _model_change(fusion="deterministic"),
+    # No experts, so nothing for the pairing head to compare: z alone.
+    "deterministic": _model_change(fusion="deterministic", pairing_disagreement=False),
     "no_pairing": lambda r: dataclasses.replace(
         r, weights=dataclasses.replace(r.weights, paired=0.0, unpaired=0.0)
     ),
@@ -154,6 +155,12 @@ def _representation(**fields) -> rep.RepresentationConfig:
     return dataclasses.replace(rep.RepresentationConfig(learning_rate=1e-3), **fields)
 
 
+# Our presets' pairing head (not the papers'): a 128-wide hidden layer reading z and the experts'
+# disagreement. On CPU (6,400 samples, 10 epochs, two seeds) it lifted held-out pairing accuracy
+# from 0.79 / 0.74 (hidden layer on z alone) to 0.87 / 0.82, contact AUROC unchanged (RESULTS.md).
+_PAIRING_HEAD = dict(pairing_hidden=(128,), pairing_disagreement=True)
+
+
 # The representation trains at ~125 samples/s at 64x64 on 2 CPU cores (RESULTS.md) and the env
 # renders ~300 RGB-D frames/s there, so the CPU presets are small; `gpu` is the issue's scale
 # (>= 100k samples, >= 1M PPO steps per policy) and `paper` the paper's 128 px with the
@@ -183,7 +190,9 @@ PRESETS = {
     "quick": lambda: _preset(
         "quick",
         data=peg_data.PegDataConfig(num_episodes=64, episode_length=50, parallel_episodes=32),
-        representation=_representation(batch_size=32, epochs=5),
+        representation=_representation(
+            model=rep.MultimodalConfig(**_PAIRING_HEAD), batch_size=32, epochs=5
+        ),
         ppo=peg_ppo_config(
             num_timesteps=20_000,
             num_envs=32,
@@ -222,7 +231,9 @@ PRESETS = {
     "gpu": lambda: _preset(
         "gpu",
         data=peg_data.PegDataConfig(num_episodes=1024, episode_length=100, parallel_episodes=1024),
-        representation=_representation(batch_size=256, epochs=10),
+        representation=_representation(
+            model=rep.MultimodalConfig(**_PAIRING_HEAD), batch_size=256, epochs=10
+        ),
         representations=("episode_contrast",),
         # 20,480 env steps per PPO iteration (one 10-step unroll of 2,048 envs), ~117
         # iterations: on CPU the latent policy needed 100-200. The H200 run of session 13 had

@@ -182,6 +182,16 @@ def test_the_ablations_change_only_what_they_name():
             assert flat[group][key] == (list(value) if isinstance(value, tuple) else value)
 
 
+# The ids are not the bare preset names: a test keyword "gpu" marks a GPU-only test (conftest).
+@pytest.mark.parametrize("preset", list(peg_pipeline.PRESETS), ids=lambda p: f"preset-{p}")
+def test_every_ablation_is_a_valid_model_in_every_preset(preset):
+    # e.g. the gpu preset's pairing head reads the experts' disagreement, which the
+    # deterministic ablation (no experts) must drop.
+    cfg = pipeline.make_config(preset, ["task=peg"])
+    for name in peg_pipeline.ABLATIONS:
+        peg_pipeline.representation_config(cfg, name).validate()
+
+
 def test_the_report_shows_reconstruction_errors_and_the_paper_beside_each_policy():
     blank = dict.fromkeys(
         ("contact_auroc", "pairing_accuracy", "ee_mse", "flow_epe", "flow_epe_zero_baseline")
