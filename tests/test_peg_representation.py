@@ -182,7 +182,7 @@ def test_model_outputs_and_ablations(peg_data, cfg):
     np.testing.assert_array_equal(a, b)
 
 
-def test_a_pairing_head_without_width_is_refused():
+def test_bad_pairing_heads_are_refused():
     with pytest.raises(ValueError, match="pairing_hidden"):
         MultimodalConfig(pairing_hidden=(0,)).validate()
     with pytest.raises(ValueError, match="pairing_disagreement"):

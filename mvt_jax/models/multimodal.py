@@ -332,8 +332,10 @@ class MultimodalModel(nn.Module):
                 z_p = self.encode(batch["partner"], k_partner)[0]
                 out["partner_embedding"] = _unit(self.episode_embed(z_p))
         if "unpaired_ft" in batch:
-            unpaired = self.encode(batch, k_unpaired, batch["unpaired_ft"], batch["unpaired_proprio"])
-            out["unpaired_logit"] = self.pairing(unpaired[4])[:, 0]
+            *_, unpaired_input = self.encode(
+                batch, k_unpaired, batch["unpaired_ft"], batch["unpaired_proprio"]
+            )
+            out["unpaired_logit"] = self.pairing(unpaired_input)[:, 0]
         return out
 
 
