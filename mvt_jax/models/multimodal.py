@@ -275,8 +275,8 @@ class MultimodalModel(nn.Module):
             self.episode_embed = MLP((128,), 64)
 
     def encode(self, batch, rng, ft=None, proprio=None):
-        """-> (z, mean, variance, rgb skips, pairing input). ft / proprio override the batch's
-        (pairing)."""
+        """-> (z, mean, variance, rgb skips, experts: their (means, variances) [E, B, Z], None for
+        deterministic fusion). ft / proprio override the batch's (pairing)."""
         cfg = self.config
         feats, skips = {}, None
         if "rgb" in cfg.modalities:
@@ -289,22 +289,25 @@ class MultimodalModel(nn.Module):
             feats["proprio"] = self.proprio(batch["proprio"] if proprio is None else proprio)
         if cfg.fusion == "deterministic":
             z = self.fuse(jnp.concatenate([feats[m] for m in cfg.modalities], axis=-1))
-            return z, z, jnp.zeros_like(z), skips, z
+            return z, z, jnp.zeros_like(z), skips, None
         stacked = jnp.stack([feats[m] for m in cfg.modalities])  # [E, B, 2z]
         means, raw = jnp.split(stacked, 2, axis=-1)
         expert_variances = nn.softplus(raw) + _VAR_FLOOR
         mean, variance = product_of_experts(means, expert_variances)
         z = mean if rng is None else mean + jnp.sqrt(variance) * jax.random.normal(rng, mean.shape)
-        pairing_input = z
-        if cfg.pairing_disagreement:
-            spread = expert_disagreement(means, expert_variances, mean)
-            pairing_input = jnp.concatenate([z, spread], axis=-1)
-        return z, mean, variance, skips, pairing_input
+        return z, mean, variance, skips, (means, expert_variances)
+
+    def pairing_logit(self, z, mean, experts):
+        """[B]: are the F/T and proprio from the image's moment? On z, and with
+        `pairing_disagreement` on how far the experts lie from their product's mean."""
+        if self.config.pairing_disagreement:
+            z = jnp.concatenate([z, expert_disagreement(*experts, mean)], axis=-1)
+        return self.pairing(z)[:, 0]
 
     def __call__(self, batch, rng=None):
         """Heads for a batch. rng None: z is the posterior mean (evaluation, frozen policy)."""
         k_paired, k_unpaired = (None, None) if rng is None else jax.random.split(rng)
-        z, mean, variance, skips, pairing_input = self.encode(batch, k_paired)
+        z, mean, variance, skips, experts = self.encode(batch, k_paired)
         if self.config.objective == "reconstruction":
             decoded = self.decoder(z, batch)
             return {"z": z, "mean": mean, "variance": variance, "recon": decoded}
@@ -313,7 +316,7 @@ class MultimodalModel(nn.Module):
             "z": z,
             "mean": mean,
             "variance": variance,
-            "paired_logit": self.pairing(pairing_input)[:, 0],
+            "paired_logit": self.pairing_logit(z, mean, experts),
             "contact_logit": self.contact(feature)[:, 0],
             "ee_next": self.ee(feature),
         }
@@ -332,10 +335,10 @@ class MultimodalModel(nn.Module):
                 z_p = self.encode(batch["partner"], k_partner)[0]
                 out["partner_embedding"] = _unit(self.episode_embed(z_p))
         if "unpaired_ft" in batch:
-            *_, unpaired_input = self.encode(
+            z_u, mean_u, _, _, experts_u = self.encode(
                 batch, k_unpaired, batch["unpaired_ft"], batch["unpaired_proprio"]
             )
-            out["unpaired_logit"] = self.pairing(unpaired_input)[:, 0]
+            out["unpaired_logit"] = self.pairing_logit(z_u, mean_u, experts_u)
         return out
 
 
