@@ -1,11 +1,14 @@
 """Time the group VAE's training step per decoder upsampling and per epoch form.
 
-  python benchmarks/vae_step.py [--sizes 32 64] [--batch 32] [--reps 10]
+  python benchmarks/vae_step.py [--sizes 32 64] [--batch 32] [--reps 10] [--quick-vae]
 
 For the report's stride-2 transposed convolutions and for sub-pixel upsampling
 (VAEConfig.upsampling): one jitted gradient of the vae1 loss (compile time, then the median of
 `reps` calls), and the time per step of a `reps`-step epoch as pretrain.make_epoch builds it,
-as one jitted lax.scan and as a Python loop over a jitted step (the CPU default).
+as one jitted lax.scan and as a Python loop over a jitted step (the CPU default), both on the
+whole batch, and the loop with the gradient over slices of pretrain.CPU_MICRO_BATCH samples (the
+CPU default since session 17). --quick-vae: the `quick` preset's decoder widths instead of the
+report's.
 """
 
 from __future__ import annotations
@@ -21,9 +24,16 @@ from mvt_jax import group_study, losses, pretrain
 from mvt_jax.models.conv_vae import VAEConfig
 
 
-def time_gradient(size: int, upsampling: str, batch: int, reps: int) -> tuple[float, float]:
+def study_config(upsampling: str, quick: bool) -> group_study.StudyConfig:
+    widths = {"decoder_channels": 32, "deconv_features": (32, 16)} if quick else {}
+    return group_study.StudyConfig(vae=VAEConfig(upsampling=upsampling, **widths))
+
+
+def time_gradient(
+    size: int, upsampling: str, batch: int, reps: int, quick: bool
+) -> tuple[float, float]:
     """(compile seconds, median seconds per call) of the vae1 loss gradient."""
-    cfg = group_study.StudyConfig(vae=VAEConfig(upsampling=upsampling))
+    cfg = study_config(upsampling, quick)
     model = group_study.build_model("vae1", cfg, (size, size))
     params = group_study.init_params(model, (size, size), 0)
     terms = group_study.terms_fn(model)
@@ -46,15 +56,17 @@ def time_gradient(size: int, upsampling: str, batch: int, reps: int) -> tuple[fl
     return compile_s, sorted(times)[len(times) // 2]
 
 
-def time_epoch(size: int, upsampling: str, batch: int, steps: int, scan: bool) -> float:
+def time_epoch(
+    size: int, upsampling: str, batch: int, steps: int, scan: bool, quick: bool, micro_batch: int
+) -> float:
     """Seconds per step of a second call of a `steps`-step epoch (the first one compiles)."""
-    cfg = group_study.StudyConfig(vae=VAEConfig(upsampling=upsampling))
+    cfg = study_config(upsampling, quick)
     model = group_study.build_model("vae1", cfg, (size, size))
     params = group_study.init_params(model, (size, size), 0)
     weights = group_study.phases("vae1", cfg)[0].weights
     loss = pretrain.make_loss(group_study.terms_fn(model), weights, cfg.l2, losses.l2_penalty)
     optimizer = pretrain.make_optimizer(params, 1e-3, None)
-    epoch = pretrain.make_epoch(loss, optimizer, scan=scan)
+    epoch = pretrain.make_epoch(loss, optimizer, scan=scan, micro_batch=micro_batch)
     count = batch * steps
     rng = np.random.default_rng(0)
     images = jnp.asarray(rng.integers(0, 256, (count, size, size, 3), dtype=np.uint8))
@@ -76,18 +88,22 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[32, 64])
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--reps", type=int, default=10)
+    parser.add_argument("--quick-vae", action="store_true", help="the quick preset's widths")
     args = parser.parse_args()
     device = jax.devices()[0]
     print(f"device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}")
     for size in args.sizes:
         for upsampling in ("transpose", "subpixel"):
-            compile_s, median = time_gradient(size, upsampling, args.batch, args.reps)
-            scanned = time_epoch(size, upsampling, args.batch, args.reps, scan=True)
-            looped = time_epoch(size, upsampling, args.batch, args.reps, scan=False)
+            common = (size, upsampling, args.batch)
+            compile_s, median = time_gradient(*common, args.reps, args.quick_vae)
+            scanned = time_epoch(*common, args.reps, True, args.quick_vae, 0)
+            looped = time_epoch(*common, args.reps, False, args.quick_vae, 0)
+            sliced = time_epoch(*common, args.reps, False, args.quick_vae, pretrain.CPU_MICRO_BATCH)
             print(
                 f"{size}x{size} {upsampling:9s} batch {args.batch}: {median * 1e3:7.1f} ms per "
                 f"gradient (compile {compile_s:.1f} s); per epoch step {scanned * 1e3:7.1f} ms "
-                f"as a scan, {looped * 1e3:7.1f} ms as a loop"
+                f"as a scan, {looped * 1e3:7.1f} ms as a loop, {sliced * 1e3:7.1f} ms as a loop "
+                f"over slices of {pretrain.CPU_MICRO_BATCH}"
             )
 
 

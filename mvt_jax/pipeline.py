@@ -133,7 +133,9 @@ PRESETS = {
     # The CPU default (at most 10 minutes on 2 cores): the joint VAE (procedure 1), then PPO on
     # its latent. Sub-pixel upsampling trains the VAE ~2x faster than transposed convolutions on
     # a CPU, and a decoder of half the report's widths ~1.7x faster again; PPO gets 400k steps
-    # (8 min 20 s in all; PPO on the latent 0.57 of perfect; RESULTS.md, session 6).
+    # (8 min 57 s in all from a cold compilation cache, with the CPU's gradient slices; PPO on
+    # the latent 0.38-0.61 of perfect over four runs of three VAEs; RESULTS.md, sessions 6, 7
+    # and 17).
     "quick": lambda: _preset(
         "quick",
         env=_QUICK_ENV,

@@ -99,11 +99,35 @@ def make_loss(
     return loss
 
 
-def make_step(loss_fn, optimizer, mesh=None, augment=None):
+# XLA's CPU backend runs the backward pass of strided convolutions superlinearly in the batch:
+# the group VAE's gradient at batch 32 costs 3.4x that at 16 on 2 cores (RESULTS.md, session 17).
+# So on CPU a batch's gradient is the mean of the gradients of its slices of this many samples.
+CPU_MICRO_BATCH = 16
+
+
+def micro_batches(batch_size: int, micro_batch: int | None, mesh=None) -> int:
+    """How many equal slices make_step cuts a batch into: batch_size / micro_batch when that
+    divides evenly (and each slice still splits over the mesh's devices), else 1. micro_batch
+    None: CPU_MICRO_BATCH on the CPU backend, the whole batch on accelerators; 0: whole."""
+    if micro_batch is None:
+        micro_batch = CPU_MICRO_BATCH if jax.default_backend() == "cpu" else 0
+    devices = 1 if mesh is None else mesh.devices.size
+    if micro_batch <= 0 or batch_size <= micro_batch or batch_size % micro_batch:
+        return 1
+    return batch_size // micro_batch if micro_batch % devices == 0 else 1
+
+
+def make_step(loss_fn, optimizer, mesh=None, augment=None, micro_batch: int | None = None):
     """(state, images [N,...] uint8, targets [N], index [B] int32) -> (state, metrics): one
     optimiser step on the mini-batch gathered by index (the data stay on device). With a `data`
     mesh (mvt_jax.sharding) the gathered batch is split over its devices. `augment(images,
-    targets, rng) -> (images, targets)` transforms each training batch (mvt_jax.augment)."""
+    targets, rng) -> (images, targets)` transforms each training batch (mvt_jax.augment).
+
+    The gradient is taken over `micro_batches(B, micro_batch, mesh)` equal slices of the batch,
+    unrolled in the one program, and averaged: the loss is a weighted sum of batch means of
+    per-sample terms (make_loss), so the mean over equal slices is the same loss and gradient;
+    only the slices draw their own noise (the rng folded with the slice number)."""
+    grad_fn = jax.grad(loss_fn, has_aux=True)
 
     def step(state: TrainState, images, targets, index):
         rng, step_rng = jax.random.split(state.rng)
@@ -111,10 +135,22 @@ def make_step(loss_fn, optimizer, mesh=None, augment=None):
         if augment is not None:
             step_rng, aug_rng = jax.random.split(step_rng)
             batch_images, batch_targets = augment(batch_images, batch_targets, aug_rng)
-        batch_images, batch_targets = sharding.split_batch((batch_images, batch_targets), mesh)
-        grads, metrics = jax.grad(loss_fn, has_aux=True)(
-            state.params, batch_images, batch_targets, step_rng, state.step
-        )
+        slices = micro_batches(index.shape[0], micro_batch, mesh)
+        if slices == 1:
+            batch = sharding.split_batch((batch_images, batch_targets), mesh)
+            grads, metrics = grad_fn(state.params, *batch, step_rng, state.step)
+        else:
+            size, parts = index.shape[0] // slices, []
+            for i in range(slices):
+                part = (
+                    batch_images[i * size : (i + 1) * size],
+                    batch_targets[i * size : (i + 1) * size],
+                )
+                part = sharding.split_batch(part, mesh)
+                parts.append(
+                    grad_fn(state.params, *part, jax.random.fold_in(step_rng, i), state.step)
+                )
+            grads, metrics = jax.tree.map(lambda *v: sum(v) / slices, *parts)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         return TrainState(params, opt_state, state.step + 1, rng), metrics
@@ -122,15 +158,24 @@ def make_step(loss_fn, optimizer, mesh=None, augment=None):
     return step
 
 
-def make_epoch(loss_fn, optimizer, scan: bool | None = None, step=None, mesh=None, augment=None):
+def make_epoch(
+    loss_fn,
+    optimizer,
+    scan: bool | None = None,
+    step=None,
+    mesh=None,
+    augment=None,
+    micro_batch: int | None = None,
+):
     """(state, images, targets, batches [S, B]) -> (state, mean metrics) over S steps.
 
     On accelerators the epoch is one jitted lax.scan (no per-step dispatch). On CPU it is a
     Python loop over one jitted step: XLA's CPU backend runs these convolutions 4x (transposed)
     to 28x (sub-pixel) slower inside a while loop than as a top-level program (RESULTS.md).
-    `scan` forces either; `step` replaces make_step's (tests wrap it to count traces).
+    `scan` forces either; `step` replaces make_step's (tests wrap it to count traces);
+    `micro_batch`: see make_step.
     """
-    step = step or make_step(loss_fn, optimizer, mesh, augment)
+    step = step or make_step(loss_fn, optimizer, mesh, augment, micro_batch)
     if scan is None:
         scan = jax.default_backend() != "cpu"
     if scan:

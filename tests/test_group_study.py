@@ -9,6 +9,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from mvt_jax import evaluate, group_study, losses, pretrain
@@ -162,6 +163,34 @@ def test_train_epoch_is_traced_once(tiny_data):
             state, metrics = epoch(state, data["images"], data["targets"], batches)
         assert int(state.step) == 12, scan
         assert np.isfinite(float(metrics["loss/total"])), scan
+
+
+def test_a_micro_batched_step_is_the_whole_batch_step(tiny_data):
+    """The CPU's slices (make_step's micro_batch) average to the whole batch's loss and gradient:
+    the CNN without dropout draws no noise, so one step gives the same parameters either way."""
+    _, data = tiny_data
+    cfg = dataclasses.replace(CFG, cnn=dataclasses.replace(CFG.cnn, dropout=0.0))
+    model = group_study.build_model("cnn", cfg, (SIZE, SIZE))
+    params = group_study.init_params(model, (SIZE, SIZE), 0)
+    loss = pretrain.make_loss(group_study.terms_fn(model), {"action": 1.0}, 1e-3, losses.l2_penalty)
+    optimizer = optax.sgd(0.1)  # Adam's first step is sign-like: it would hide a scaled gradient
+    state = pretrain.TrainState(
+        params, optimizer.init(params), jnp.zeros((), jnp.int32), jax.random.PRNGKey(0)
+    )
+    index = jnp.arange(8, dtype=jnp.int32)
+    results = [
+        jax.jit(pretrain.make_step(loss, optimizer, micro_batch=m))(
+            state, data["images"], data["targets"], index
+        )
+        for m in (0, 4, 2)
+    ]
+    assert [pretrain.micro_batches(8, m) for m in (0, 4, 2)] == [1, 2, 4]
+    (whole, whole_metrics), *micro = results
+    for stepped, metrics in micro:
+        chex.assert_trees_all_close(stepped.params, whole.params, rtol=1e-5, atol=1e-6)
+        chex.assert_trees_all_close(metrics, whole_metrics, rtol=1e-5)
+    # Slices that do not divide the batch, or are not smaller than it, leave it whole.
+    assert [pretrain.micro_batches(b, 16) for b in (32, 24, 16, 8)] == [2, 1, 1, 1]
 
 
 def test_kl_warmup_ramps_the_weight_from_zero():
