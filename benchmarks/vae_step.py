@@ -14,6 +14,7 @@ report's.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -22,11 +23,16 @@ import numpy as np
 
 from mvt_jax import group_study, losses, pretrain
 from mvt_jax.models.conv_vae import VAEConfig
+from mvt_jax.pipeline import QUICK_VAE
 
 
 def study_config(upsampling: str, quick: bool) -> group_study.StudyConfig:
-    widths = {"decoder_channels": 32, "deconv_features": (32, 16)} if quick else {}
-    return group_study.StudyConfig(vae=VAEConfig(upsampling=upsampling, **widths))
+    vae = (
+        dataclasses.replace(QUICK_VAE, upsampling=upsampling)
+        if quick
+        else VAEConfig(upsampling=upsampling)
+    )
+    return group_study.StudyConfig(vae=vae)
 
 
 def time_gradient(

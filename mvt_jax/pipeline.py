@@ -84,7 +84,7 @@ def _preset(name: str, **fields) -> TrainConfig:
 # of perfect, RESULTS.md), so the `quick` default pays for 64x64 (~9 s per VAE epoch on 2 cores).
 _SMOKE_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
 _QUICK_ENV = GroupConfig(image_size=64, conversation=ConversationConfig(saliency_grid=16))
-_QUICK_VAE = VAEConfig(upsampling="subpixel", decoder_channels=32, deconv_features=(32, 16))
+QUICK_VAE = VAEConfig(upsampling="subpixel", decoder_channels=32, deconv_features=(32, 16))
 # The group settings that learn (RESULTS.md): Adam 1e-3, a KL weight of 1e-4 (the report's 8
 # against a per-pixel image MSE collapses q(z|x) onto the prior, so z carries nothing) and the
 # periodic action loss (0.73 of perfect against MSE's 0.58 for the same CNN on CPU).
@@ -141,7 +141,7 @@ PRESETS = {
         env=_QUICK_ENV,
         data=group_data.GroupDataConfig(num_runs=50),
         study=group_study.StudyConfig(
-            models=("vae1",), epochs=30, vae=_QUICK_VAE, **_LEARNING_STUDY
+            models=("vae1",), epochs=30, vae=QUICK_VAE, **_LEARNING_STUDY
         ),
         # PPO at 3e-4: at 1e-3 it reached 0.26 of perfect even on the privileged state, 0.98 at
         # 3e-4; on the latent 0.61 against 0.54 (RESULTS.md, session 7).

@@ -136,21 +136,17 @@ def make_step(loss_fn, optimizer, mesh=None, augment=None, micro_batch: int | No
             step_rng, aug_rng = jax.random.split(step_rng)
             batch_images, batch_targets = augment(batch_images, batch_targets, aug_rng)
         slices = micro_batches(index.shape[0], micro_batch, mesh)
-        if slices == 1:
-            batch = sharding.split_batch((batch_images, batch_targets), mesh)
-            grads, metrics = grad_fn(state.params, *batch, step_rng, state.step)
-        else:
-            size, parts = index.shape[0] // slices, []
-            for i in range(slices):
-                part = (
-                    batch_images[i * size : (i + 1) * size],
-                    batch_targets[i * size : (i + 1) * size],
-                )
-                part = sharding.split_batch(part, mesh)
-                parts.append(
-                    grad_fn(state.params, *part, jax.random.fold_in(step_rng, i), state.step)
-                )
-            grads, metrics = jax.tree.map(lambda *v: sum(v) / slices, *parts)
+        size, parts = index.shape[0] // slices, []
+        for i in range(slices):
+            part = (
+                batch_images[i * size : (i + 1) * size],
+                batch_targets[i * size : (i + 1) * size],
+            )
+            part_rng = step_rng if slices == 1 else jax.random.fold_in(step_rng, i)
+            parts.append(
+                grad_fn(state.params, *sharding.split_batch(part, mesh), part_rng, state.step)
+            )
+        grads, metrics = jax.tree.map(lambda *v: sum(v) / slices, *parts)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         return TrainState(params, opt_state, state.step + 1, rng), metrics

@@ -277,25 +277,26 @@ class MultimodalModel(nn.Module):
     def encode(self, batch, rng, ft=None, proprio=None):
         """-> (z, mean, variance, rgb skips, experts: their (means, variances) [E, B, Z], None for
         deterministic fusion). ft / proprio override the batch's (pairing)."""
-        return self._fuse(*self._modality_features(batch, ft, proprio), rng)
+        image_feats, skips = self._image_features(batch)
+        return self._fuse({**image_feats, **self._touch_features(batch, ft, proprio)}, skips, rng)
 
-    def _modality_features(self, batch, ft=None, proprio=None, images=None):
-        """-> ({modality: its encoder's output}, rgb skips). images: the (features, skips) of this
-        batch's rgb and depth, already computed (the unpaired pass changes only F/T and proprio)."""
-        cfg = self.config
-        if images is not None:
-            feats, skips = dict(images[0]), images[1]
-        else:
-            feats, skips = {}, None
-            if "rgb" in cfg.modalities:
-                feats["rgb"], skips = self.rgb(batch["rgb"])
-            if "depth" in cfg.modalities:
-                feats["depth"] = self.depth(batch["depth"])[0]
-        if "ft" in cfg.modalities:
-            feats["ft"] = self.ft(batch["ft"] if ft is None else ft)
-        if "proprio" in cfg.modalities:
-            feats["proprio"] = self.proprio(batch["proprio"] if proprio is None else proprio)
+    def _image_features(self, batch):
+        """-> ({rgb / depth: its encoder's output}, rgb skips) for the modalities in use."""
+        feats, skips = {}, None
+        if "rgb" in self.config.modalities:
+            feats["rgb"], skips = self.rgb(batch["rgb"])
+        if "depth" in self.config.modalities:
+            feats["depth"] = self.depth(batch["depth"])[0]
         return feats, skips
+
+    def _touch_features(self, batch, ft=None, proprio=None):
+        """-> {ft / proprio: its encoder's output}; ft / proprio override the batch's."""
+        feats = {}
+        if "ft" in self.config.modalities:
+            feats["ft"] = self.ft(batch["ft"] if ft is None else ft)
+        if "proprio" in self.config.modalities:
+            feats["proprio"] = self.proprio(batch["proprio"] if proprio is None else proprio)
+        return feats
 
     def _fuse(self, feats, skips, rng):
         """Modality features -> encode's tuple: the product of the experts, or the MLP fusion."""
@@ -320,7 +321,8 @@ class MultimodalModel(nn.Module):
     def __call__(self, batch, rng=None):
         """Heads for a batch. rng None: z is the posterior mean (evaluation, frozen policy)."""
         k_paired, k_unpaired = (None, None) if rng is None else jax.random.split(rng)
-        feats, skips = self._modality_features(batch)
+        image_feats, skips = self._image_features(batch)
+        feats = {**image_feats, **self._touch_features(batch)}
         z, mean, variance, skips, experts = self._fuse(feats, skips, k_paired)
         if self.config.objective == "reconstruction":
             decoded = self.decoder(z, batch)
@@ -350,11 +352,8 @@ class MultimodalModel(nn.Module):
                 out["partner_embedding"] = _unit(self.episode_embed(z_p))
         if "unpaired_ft" in batch:
             # The same images: their encoders' outputs are reused, not computed a second time.
-            images = ({m: feats[m] for m in ("rgb", "depth") if m in feats}, skips)
-            unpaired = self._modality_features(
-                batch, batch["unpaired_ft"], batch["unpaired_proprio"], images
-            )
-            z_u, mean_u, _, _, experts_u = self._fuse(*unpaired, k_unpaired)
+            touch = self._touch_features(batch, batch["unpaired_ft"], batch["unpaired_proprio"])
+            z_u, mean_u, _, _, experts_u = self._fuse({**image_feats, **touch}, skips, k_unpaired)
             out["unpaired_logit"] = self.pairing_logit(z_u, mean_u, experts_u)
         return out
 
