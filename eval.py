@@ -136,12 +136,7 @@ def evaluate_run(opts) -> int:
     key = jax.random.PRNGKey(opts.seed)
     policy = scored[best]
     frames = evaluate.rollout_frames(env, lambda s, k: policy(s.obs, k), key, opts.gif_steps)
-    gif = viz.save_gif(frames, Path(opts.run_dir) / "figures" / f"rollout-{best}.gif")
-    print(f"[eval] wrote {gif}")
-    if opts.json:
-        opts.json.parent.mkdir(parents=True, exist_ok=True)
-        opts.json.write_text(json.dumps({"run": str(opts.run_dir), "rows": rows}, indent=2))
-    return 0
+    return _save_run_outputs(opts, best, frames, rows)
 
 
 def evaluate_peg_run(opts, cfg, representations: dict[str, Path], policies: dict[str, Path]) -> int:
@@ -160,6 +155,11 @@ def evaluate_peg_run(opts, cfg, representations: dict[str, Path], policies: dict
     frames = evaluate.rollout_frames(
         env, scored[best], jax.random.PRNGKey(opts.seed), min(opts.gif_steps, opts.steps)
     )
+    return _save_run_outputs(opts, best, frames, rows)
+
+
+def _save_run_outputs(opts, best: str, frames, rows: list[dict]) -> int:
+    """The GIF of policy `best` into the run's figures/, and the rows to --json if given."""
     gif = viz.save_gif(frames, Path(opts.run_dir) / "figures" / f"rollout-{best}.gif")
     print(f"[eval] wrote {gif}")
     if opts.json:
