@@ -133,15 +133,17 @@ PRESETS = {
     # The CPU default (at most 10 minutes on 2 cores): the joint VAE (procedure 1), then PPO on
     # its latent. Sub-pixel upsampling trains the VAE ~2x faster than transposed convolutions on
     # a CPU, and a decoder of half the report's widths ~1.7x faster again; PPO gets 400k steps
-    # (8 min 57 s in all from a cold compilation cache, with the CPU's gradient slices; PPO on
-    # the latent 0.38-0.61 of perfect over four runs of three VAEs; RESULTS.md, sessions 6, 7
-    # and 17).
+    # (8 min 28 s in all from a cold compilation cache, with the CPU's gradient slices; the VAE
+    # 0.64 of perfect, PPO on its latent 0.59; RESULTS.md, sessions 6, 7, 17 and 18).
     "quick": lambda: _preset(
         "quick",
         env=_QUICK_ENV,
         data=group_data.GroupDataConfig(num_runs=50),
+        # No L2 on the convolutions: with the report's 5e-4 the VAE sat at chance for its first
+        # 14-22 epochs (4 runs), without it for 11-12 (3 seeds), ending at a validation action
+        # loss of 0.32-0.39 against 0.37-0.86 (RESULTS.md, session 18).
         study=group_study.StudyConfig(
-            models=("vae1",), epochs=30, vae=QUICK_VAE, **_LEARNING_STUDY
+            models=("vae1",), epochs=30, vae=QUICK_VAE, **_LEARNING_STUDY, l2=0.0
         ),
         # PPO at 3e-4: at 1e-3 it reached 0.26 of perfect even on the privileged state, 0.98 at
         # 3e-4; on the latent 0.61 against 0.54 (RESULTS.md, session 7).
