@@ -4,9 +4,19 @@ brax 0.14.2's PPO, SAC and APG replicate their training state with `jax.device_p
 which jax 0.10 removed (google/brax issue 671). `patch_brax()` puts back an equivalent built on a
 NamedSharding, and only when the jax in use lacks the function; mvt_jax.policy calls it on import,
 so every use of brax's trainers in this project goes through it.
+
+mujoco-mjx prints "Failed to import warp: ..." to stdout on import when the optional Warp backend
+is absent (it always is here: this project runs MJX's JAX implementation). `import_mjx_quietly()`
+moves those lines to the debug log; `mvt_jax` and `envs` call it on import, before anything else
+can import mjx.
 """
 
 from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -38,3 +48,22 @@ def patch_brax() -> bool:
         return False
     jax.device_put_replicated = device_put_replicated
     return True
+
+
+_WARP_NOTICE = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+def import_mjx_quietly() -> None:
+    """Imports mujoco.mjx once with its Warp-absent notices sent to the debug log; any other line it
+    prints still reaches stdout."""
+    if "mujoco.mjx" in sys.modules:
+        return
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        import mujoco.mjx  # noqa: F401
+    log = logging.getLogger(__name__)
+    for line in printed.getvalue().splitlines():
+        if line.startswith(_WARP_NOTICE):
+            log.debug("mujoco.mjx: %s", line)
+        else:
+            print(line)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -52,6 +54,14 @@ def trained(tmp_path_factory):
     records = []
     policy_dir = ppo.train(TargetEnv(), TINY, folder, seed=0, log=records.append)
     return folder, policy_dir, records
+
+
+def test_importing_the_project_keeps_mjx_s_warp_notice_off_stdout():
+    # mujoco-mjx prints "Failed to import warp: ..." when Warp is absent; a fresh process shows
+    # whether importing mvt_jax / envs (which import mjx first) keeps it out of users' output.
+    code = "import mvt_jax, envs, mujoco.mjx; print('imported')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "imported"
 
 
 def test_ppo_learns_the_trivial_task(trained):
