@@ -7,8 +7,8 @@ so every use of brax's trainers in this project goes through it.
 
 mujoco-mjx prints "Failed to import warp: ..." to stdout on import when the optional Warp backend
 is absent (it always is here: this project runs MJX's JAX implementation). `import_mjx_quietly()`
-moves those lines to the debug log; `mvt_jax` and `envs` call it on import, before anything else
-can import mjx.
+moves those lines to the debug log; `import mvt_jax` runs it (and `envs` imports mvt_jax), so the
+project's commands and tests never show them; a process that imports mjx itself first still does.
 """
 
 from __future__ import annotations
