@@ -19,6 +19,9 @@ import sys
 import time
 from pathlib import Path
 
+import mvt_jax  # noqa: F401  (imports mujoco.mjx without its Warp notice)
+
+# isort: split
 import jax
 import jax.numpy as jnp
 from mujoco import mjx

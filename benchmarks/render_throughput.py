@@ -28,6 +28,10 @@ import time
 from pathlib import Path
 
 import gl_backend  # sets MUJOCO_GL; before mujoco (isort keeps it there: g < m)
+
+import mvt_jax  # noqa: F401  (imports mujoco.mjx without its Warp notice)
+
+# isort: split
 import jax
 import jax.numpy as jnp
 import mujoco
