@@ -155,16 +155,23 @@ def opengl_rgbd(env: PegInsertion, size: int, frames: int) -> dict:
         mujoco.mj_forward(model, data)
         model.vis.quality.offsamples = 0
         gl = mujoco.Renderer(model, size, size)
-        start = time.perf_counter()
-        for _ in range(frames):
-            data.qpos[0] += 1e-4
-            mujoco.mj_kinematics(model, data)
+
+        def draw():
             gl.update_scene(data, camera="front")
             gl.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0  # the ray caster draws none here
             gl.render()
             gl.enable_depth_rendering()
             gl.render()
             gl.disable_depth_rendering()
+
+        # One untimed frame: the first pays the start-up (on the H100 machine, 20 timed frames
+        # of the process's first renderer drew 310/s, of its second 3,846/s; RESULTS.md).
+        draw()
+        start = time.perf_counter()
+        for _ in range(frames):
+            data.qpos[0] += 1e-4
+            mujoco.mj_kinematics(model, data)
+            draw()
         elapsed = time.perf_counter() - start
         gl.close()
         return {"opengl_rgbd_per_s": frames / elapsed}

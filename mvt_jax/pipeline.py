@@ -89,16 +89,18 @@ QUICK_VAE = VAEConfig(upsampling="subpixel", decoder_channels=32, deconv_feature
 # against a per-pixel image MSE collapses q(z|x) onto the prior, so z carries nothing) and the
 # periodic action loss (0.73 of perfect against MSE's 0.58 for the same CNN on CPU).
 _LEARNING_STUDY = {"learning_rate": 1e-3, "kl_weight": 1e-4, "action_loss": "wrapped"}
-# PPO at GPU scale: 4,096 envs, 40,960 env steps per iteration, 4 x 4 minibatch updates each.
+# PPO at GPU scale: 4,096 envs, 40,960 env steps per iteration, 32 minibatches x 4 updates each.
 # Learning rate 3e-4 as in `quick`: at 1e-3 the latent policy plateaued at 0.62 of perfect on an
 # H200 (RESULTS.md, session 7) and on CPU even the privileged state reached only 0.26.
 _GPU_PPO = ppo.PPOConfig(
     num_timesteps=3_000_000,
     num_envs=4096,
-    # 16 minibatches of 256 with the gradient clipped at 1.0: 0.89 of perfect against 0.61 for
-    # 4 of 1,024 unclipped, on the same VAE (RESULTS.md, session 13).
-    batch_size=256,
-    num_minibatches=16,
+    # Small minibatches with the gradient clipped at 1.0: 16 of 256 scored 0.89 of perfect
+    # against 0.61 for 4 of 1,024 unclipped (session 13); 32 of 128 scored 0.87-0.90 in four
+    # runs (mean 0.885) against 0.81-0.91 in six (mean 0.85) for 16 of 256, PPO seeds 0-2 on
+    # two VAEs (RESULTS.md, sessions 13 and 20).
+    batch_size=128,
+    num_minibatches=32,
     max_grad_norm=1.0,
     learning_rate=3e-4,
     num_evals=5,
