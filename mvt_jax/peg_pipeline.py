@@ -158,7 +158,8 @@ def _representation(**fields) -> rep.RepresentationConfig:
 # Our presets' pairing head (not the papers'): a 128-wide hidden layer reading z and the experts'
 # disagreement. On CPU (6,400 samples, 10 epochs, two seeds) it lifted held-out pairing accuracy
 # from 0.79 / 0.74 (hidden layer on z alone) to 0.87 / 0.82 (0.91 / 0.86, and 0.83 on a third
-# seed, at 20 epochs), contact AUROC no lower (RESULTS.md); at GPU scale not yet measured.
+# seed, at 20 epochs), contact AUROC no lower; at the `gpu` preset's 102k samples on an H100,
+# 0.943 (the papers' linear head: 0.80 on an H200) (RESULTS.md, sessions 13 and 20).
 _PAIRING_HEAD = dict(pairing_hidden=(128,), pairing_disagreement=True)
 
 
