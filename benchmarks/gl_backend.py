@@ -1,4 +1,5 @@
-"""MUJOCO_GL for the benchmarks' OpenGL peers, chosen when this module is imported (before mujoco).
+"""The benchmarks' OpenGL peers: MUJOCO_GL, chosen when this module is imported (before mujoco),
+and how their frames are timed.
 
 Headless EGL where libEGL exists. Where it does not (a bare GPU machine), asking for EGL makes
 `import mujoco` itself fail, so rendering is switched off instead and the OpenGL peer reports
@@ -9,6 +10,8 @@ from __future__ import annotations
 
 import ctypes.util
 import os
+import time
+from collections.abc import Callable
 
 if "MUJOCO_GL" not in os.environ:
     os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "disable"
@@ -19,3 +22,18 @@ def unavailable() -> str | None:
     if os.environ["MUJOCO_GL"].lower() in ("disable", "disabled", "off", "false", "0"):
         return f"MuJoCo rendering is off (MUJOCO_GL={os.environ['MUJOCO_GL']}; no libEGL found?)"
     return None
+
+
+def frames_per_s(model, data, draw: Callable[[], None], frames: int) -> float:
+    """Frames/s of `draw` (one MuJoCo renderer frame) while the first joint moves a little per
+    frame, after one untimed frame: the first pays the start-up (on the H100 machine, 20 timed
+    frames of a process's first renderer drew 310/s, of its second 3,846/s; RESULTS.md)."""
+    import mujoco  # after MUJOCO_GL is set above
+
+    draw()
+    start = time.perf_counter()
+    for _ in range(frames):
+        data.qpos[0] += 1e-4
+        mujoco.mj_kinematics(model, data)
+        draw()
+    return frames / (time.perf_counter() - start)

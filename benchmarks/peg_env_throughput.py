@@ -164,17 +164,9 @@ def opengl_rgbd(env: PegInsertion, size: int, frames: int) -> dict:
             gl.render()
             gl.disable_depth_rendering()
 
-        # One untimed frame: the first pays the start-up (on the H100 machine, 20 timed frames
-        # of the process's first renderer drew 310/s, of its second 3,846/s; RESULTS.md).
-        draw()
-        start = time.perf_counter()
-        for _ in range(frames):
-            data.qpos[0] += 1e-4
-            mujoco.mj_kinematics(model, data)
-            draw()
-        elapsed = time.perf_counter() - start
+        rate = gl_backend.frames_per_s(model, data, draw, frames)
         gl.close()
-        return {"opengl_rgbd_per_s": frames / elapsed}
+        return {"opengl_rgbd_per_s": rate}
     except Exception as exc:  # noqa: BLE001 - a peer that cannot run says why
         return {"opengl_error": f"{type(exc).__name__}: {exc}"}
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
 
 import gl_backend  # sets MUJOCO_GL; before mujoco (isort keeps it there: g < m)
@@ -129,15 +128,9 @@ def opengl_images_per_s(model: mujoco.MjModel, size: int, frames: int) -> dict:
             gl.render()
             gl.disable_segmentation_rendering()
 
-        draw()
-        start = time.perf_counter()
-        for _ in range(frames):
-            data.qpos[0] += 1e-4
-            mujoco.mj_kinematics(model, data)
-            draw()
-        elapsed = time.perf_counter() - start
+        rate = gl_backend.frames_per_s(model, data, draw, frames)
         gl.close()
-        return {"opengl_images_per_s": frames / elapsed, "opengl_backend": os.environ["MUJOCO_GL"]}
+        return {"opengl_images_per_s": rate, "opengl_backend": os.environ["MUJOCO_GL"]}
     except Exception as exc:  # noqa: BLE001 - a peer that cannot run says why
         return {"opengl_error": f"{type(exc).__name__}: {exc}"}
 
