@@ -26,9 +26,10 @@ def unavailable() -> str | None:
 
 def frames_per_s(model, data, draw: Callable[[], None], frames: int) -> float:
     """Frames/s of `draw` (one MuJoCo renderer frame) while the first joint moves a little per
-    frame, after one untimed frame: the first pays the start-up (on the H100 machine, 20 timed
-    frames of a process's first renderer drew 310/s, of its second 3,846/s; RESULTS.md)."""
-    import mujoco  # after MUJOCO_GL is set above
+    frame, after one untimed frame (on the H100 machine, 20 timed frames without it drew 310/s
+    for a process's first renderer and 3,846/s for its second: start-up cost, presumably;
+    RESULTS.md)."""
+    import mujoco  # here, not at the top: this module sets MUJOCO_GL before mujoco's first import
 
     draw()
     start = time.perf_counter()
