@@ -66,27 +66,29 @@ GROUP_KEYS = ("size", "shape", "images", "playground")
 
 
 def run_script(script: str, args: str, out: Path, timeout: float) -> dict:
-    """Runs one script; returns its JSON (plus the command) or a failure record."""
+    """Runs one script; returns its JSON (plus the command), or a failure record that keeps the
+    rows it measured before failing or running out of time (the scripts write --json per row)."""
     json_path = out / f"{Path(script).stem}.json"
+    json_path.unlink(missing_ok=True)  # a stale file from an earlier run is not this run's rows
     path = HERE / script  # a name in benchmarks/ (an absolute path stays as it is)
     cmd = [sys.executable, str(path), *shlex.split(args), "--json", str(json_path)]
     shown = f"benchmarks/{script}" if path.parent == HERE else str(path)
     command = f"python {shown} {args}"
     print(f"[run_all] {command}", flush=True)
+    failed = None
     try:
         done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        return {"benchmark": Path(script).stem, "command": command, "failed": f"timeout {timeout}s"}
-    (out / f"{Path(script).stem}.log").write_text(done.stdout + done.stderr)
-    if done.returncode != 0 or not json_path.exists():
-        tail = (done.stdout + done.stderr).strip().splitlines()[-5:]
-        return {
-            "benchmark": Path(script).stem,
-            "command": command,
-            "failed": f"exit {done.returncode}: " + " | ".join(tail),
-        }
-    result = json.loads(json_path.read_text())
-    result["command"] = command  # the reproducible form, not this process's absolute paths
+        log = done.stdout + done.stderr
+        if done.returncode != 0 or not json_path.exists():
+            failed = f"exit {done.returncode}: " + " | ".join(log.strip().splitlines()[-5:])
+    except subprocess.TimeoutExpired as e:
+        log = "".join(s.decode() if isinstance(s, bytes) else s or "" for s in (e.stdout, e.stderr))
+        failed = f"timeout {timeout:g}s"
+    (out / f"{Path(script).stem}.log").write_text(log)
+    result = json.loads(json_path.read_text()) if json_path.exists() else {}
+    result.update(benchmark=Path(script).stem, command=command)  # the reproducible command
+    if failed:
+        result["failed"] = failed
     return result
 
 
@@ -110,9 +112,15 @@ def markdown_section(result: dict, versions: str) -> str:
         f"`{result['command']}`",
         "",
     ]
-    if "failed" in result:
-        return "\n".join(lines + [f"Did not finish: {result['failed']}", ""])
     rows = result.get("rows", [])
+    if "failed" in result:
+        lines += [
+            f"Did not finish: {result['failed']}"
+            + (" (the rows it measured first:)" if rows else ""),
+            "",
+        ]
+        if not rows:
+            return "\n".join(lines)
     columns = []
     for row in rows:
         columns += [k for k in row if k not in columns and not isinstance(row[k], dict | list)]
@@ -120,7 +128,7 @@ def markdown_section(result: dict, versions: str) -> str:
         lines.append("| " + " | ".join(columns) + " |")
         lines.append("|" + "---|" * len(columns))
         lines += ["| " + " | ".join(_cell(r.get(c)) for c in columns) + " |" for r in rows]
-    extra = {k: v for k, v in result.items() if k not in ("rows", "command", "benchmark")}
+    extra = {k: v for k, v in result.items() if k not in ("rows", "command", "benchmark", "failed")}
     lines += ["", "Header: " + json.dumps(extra), ""]
     return "\n".join(lines)
 

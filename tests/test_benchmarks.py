@@ -93,6 +93,37 @@ def test_run_all_reports_a_failed_script_instead_of_hiding_it():
     assert "Did not finish: exit 1: boom" in section and "`python benchmarks/x.py`" in section
 
 
+SLOW_BENCHMARK = """
+import argparse, json, time
+parser = argparse.ArgumentParser()
+parser.add_argument("--json")
+args = parser.parse_args()
+row = {"worlds": 4, "steps_per_s": 40.0}
+open(args.json, "w").write(json.dumps({"benchmark": "slow", "rows": [row]}))
+print("first row written", flush=True)
+time.sleep(60)
+"""
+
+
+def test_run_all_keeps_the_rows_a_timed_out_script_measured(tmp_path):
+    """A script cut by --timeout still reports what it wrote before (each writes --json per row)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import run_all
+
+    script = tmp_path / "slow.py"
+    script.write_text(SLOW_BENCHMARK)
+    out = tmp_path / "out"
+    out.mkdir()
+    result = run_all.run_script(str(script), "", out, timeout=5)
+    assert result["failed"] == "timeout 5s" and result["rows"] == [
+        {"worlds": 4, "steps_per_s": 40.0}
+    ]
+    assert "first row written" in (out / "slow.log").read_text()
+    section = run_all.markdown_section(result, "jax 0")
+    assert "Did not finish: timeout 5s (the rows it measured first:)" in section
+    assert "| 4 | 40 |" in section
+
+
 def test_peg_pretrain_throughput_runs_and_its_peer_is_the_same_network(tmp_path):
     result = _run(
         "peg_pretrain_throughput.py",
