@@ -562,7 +562,8 @@ def _fmt(value, digits: int = 3) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
-def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalConfig) -> str:
+def representation_table(rep_rows: list[dict]) -> str:
+    """The representations' held-out quality as a markdown table (the report's first table)."""
     lines = [
         "## Representations (held-out episodes, best validation epoch)",
         "",
@@ -586,8 +587,13 @@ def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalCon
             f"{_fmt(r['flow_epe_zero_baseline'])} | {probe} | {', '.join(recon) or '-'} | "
             f"{r['train_seconds']:.0f} |"
         )
-    lines += [
-        "",
+    return "\n".join(lines) + "\n"
+
+
+def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalConfig) -> str:
+    """The report's tables: representation quality, then every policy's insertion success."""
+    lines = [
+        representation_table(rep_rows),
         f"## Insertion success ({eval_cfg.episodes} episodes x {eval_cfg.steps} control steps)",
         "",
         "| policy | inserted at the end | ever inserted | median first step | paper (sim) |",
@@ -620,6 +626,7 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
     del data  # the PPO and evaluation stages do not read the dataset
     rep_rows = representation_rows(representations)
     if stop_after == "pretrain":
+        print(representation_table(rep_rows))  # what a pretraining-only run is for
         return folder
     with clock.stage("ppo"):
         policies = stage_ppo(folder, cfg, representations)
