@@ -132,6 +132,13 @@ class PegTrainConfig:
             f"{jax.local_device_count()} local devices (collection splits them)",
         )
         self.representation.validate()
+        # Every stage is seeded from `seed` (one run, one seed); a representation.seed of its own
+        # would be ignored silently, so it is refused instead.
+        require(
+            self.representation.seed in (0, self.seed),
+            f"representation.seed={self.representation.seed} is not used by the pipeline: every "
+            f"stage takes seed={self.seed}; set --config.seed instead",
+        )
         unknown = [r for r in self.representations if r not in ABLATIONS]
         require(not unknown, f"representations: unknown {unknown}; choose from {list(ABLATIONS)}")
         require(len(self.representations) >= 1, "representations needs at least one entry")

@@ -130,6 +130,7 @@ def test_eval_scores_a_peg_run_and_writes_a_gif(peg_run, capsys):
         ("representations=full,no_touch", "unknown"),
         ("policies=pixels", "the peg task has"),
         ("representation.model.image_size=128", "must match"),
+        ("representation.seed=3", "set --config.seed instead"),
     ],
 )
 def test_bad_peg_configs_are_refused_before_anything_runs(override, message):
