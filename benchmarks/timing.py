@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -51,9 +52,12 @@ def header(benchmark: str, **fields) -> dict:
 
 
 def write_json(path: Path | None, head: dict, rows: list[dict]) -> None:
+    """Rewrites the --json file atomically: a script killed mid-write leaves the last whole file."""
     if path:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({**head, "rows": rows}, indent=2))
+        partial = path.with_name(path.name + ".partial")
+        partial.write_text(json.dumps({**head, "rows": rows}, indent=2))
+        os.replace(partial, path)
 
 
 class Results:
