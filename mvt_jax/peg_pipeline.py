@@ -17,6 +17,7 @@ import json
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import ClassVar
 
 import jax
 import numpy as np
@@ -111,6 +112,8 @@ class PegTrainConfig:
         default_factory=rep.RepresentationConfig
     )
     representations: tuple[str, ...] = ("full",)  # names of ABLATIONS to train
+    # A finished run folder may be reopened with more representations (run_folder.open_run).
+    GROWABLE: ClassVar[tuple[str, ...]] = ("representations",)
     policies: tuple[str, ...] = ("latent", "privileged")  # PEG_POLICIES; () skips PPO
     ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: peg_ppo_config())
     eval: PegEvalConfig = dataclasses.field(default_factory=PegEvalConfig)

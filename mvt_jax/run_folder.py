@@ -27,16 +27,25 @@ def open_run(cfg) -> Path:
     """Creates (or reopens, to resume) the run folder and writes config.json.
 
     Reopening a folder made with other settings is an error: its finished stages would not
-    belong to this config.
+    belong to this config. The one exception is a list field the config class names in
+    GROWABLE (the peg task's `representations`) gaining entries: each entry has its own
+    folder, so the finished ones stay valid and only the new ones are trained.
     """
     folder = run_folder(cfg)
     path = folder / "config.json"
     saved = config_lib.to_dict(cfg)
-    if path.exists() and config_lib.as_current(type(cfg), json.loads(path.read_text())) != saved:
-        raise ValueError(
-            f"{path} holds a different config; resume with the same settings or choose another "
-            "--config.run_dir"
-        )
+    if path.exists():
+        before = config_lib.as_current(type(cfg), json.loads(path.read_text()))
+        growable = getattr(type(cfg), "GROWABLE", ())
+        for name in growable:  # entries may be added, never removed
+            if set(before.get(name, ())) <= set(saved.get(name, ())):
+                before[name] = saved[name]
+        if before != saved:
+            grow = f" (only {', '.join(growable)} may gain entries)" if growable else ""
+            raise ValueError(
+                f"{path} holds a different config; resume with the same settings{grow} or "
+                "choose another --config.run_dir"
+            )
     folder.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(saved, indent=2))
     return folder

@@ -26,3 +26,23 @@ def test_a_folder_from_before_a_new_config_field_reopens_but_other_settings_do_n
         path.write_text(json.dumps({**saved, **change}))
         with pytest.raises(ValueError, match="different config"):
             open_run(cfg)
+
+
+def test_a_peg_folder_reopens_with_more_representations_but_not_fewer(tmp_path):
+    run = ["task=peg", f"run_dir={tmp_path / 'peg'}"]
+    first = pipeline.make_config("cpu-smoke", run + ["representations=full,no_vision"])
+    path = open_run(first) / "config.json"
+    more = pipeline.make_config("cpu-smoke", run + ["representations=full,no_vision,deterministic"])
+    assert open_run(more) == tmp_path / "peg"  # the finished two are reused, one is added
+    assert json.loads(path.read_text())["representations"] == ["full", "no_vision", "deterministic"]
+    for refused in (
+        ["representations=full"],
+        ["representations=full,deterministic,no_vision", "seed=3"],
+    ):
+        with pytest.raises(ValueError, match="only representations may gain entries"):
+            open_run(pipeline.make_config("cpu-smoke", run + refused))
+    # The group task's config names nothing growable.
+    group = dataclasses.replace(pipeline.make_config("cpu-smoke"), run_dir=str(tmp_path / "g"))
+    open_run(group)
+    with pytest.raises(ValueError, match="same settings or choose"):
+        open_run(dataclasses.replace(group, seed=3))
