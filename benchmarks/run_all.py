@@ -82,7 +82,11 @@ def run_script(script: str, args: str, out: Path, timeout: float) -> dict:
         if done.returncode != 0 or not json_path.exists():
             failed = f"exit {done.returncode}: " + " | ".join(log.strip().splitlines()[-5:])
     except subprocess.TimeoutExpired as e:
-        log = "".join(s.decode() if isinstance(s, bytes) else s or "" for s in (e.stdout, e.stderr))
+        # TimeoutExpired carries bytes even with text=True; a cut may split a character
+        streams = (e.stdout, e.stderr)
+        log = "".join(
+            b.decode(errors="replace") if isinstance(b, bytes) else b or "" for b in streams
+        )
         failed = f"timeout {timeout:g}s"
     (out / f"{Path(script).stem}.log").write_text(log)
     result = json.loads(json_path.read_text()) if json_path.exists() else {}
