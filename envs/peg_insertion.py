@@ -54,6 +54,9 @@ from mvt_jax.render.renderer import ScenePoses
 PEG_SHAPES = ("square", "triangle", "hexagon", "round", "semicircle")
 FT_WINDOW = 32
 PRIVILEGED_FIELDS = ("s_x", "s_y", "s_z", "yaw", "v_x", "v_y", "v_z", "yaw_rate")
+# The entries of obs["proprio"] (tip x, y, z, wrist velocity x3, yaw, yaw rate) that make up the
+# pose the `ee_next` label holds one control step later (tip x, y, z, yaw).
+PROPRIO_POSE = (0, 1, 2, 6)
 _FT_BODY_GAP = 0.01  # m between the wrist joint origin and the sensor body
 # What an episode changes besides the physics (the wrist target, the control-step count, the F/T
 # window) lives in mjx.Data.userdata, not in State.info: brax's AutoResetWrapper restores only

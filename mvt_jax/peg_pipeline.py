@@ -358,7 +358,7 @@ def representation_panels(history: list[dict]) -> dict[str, list[str]]:
             "val/pairing_accuracy",
         ],
         "flow EPE on moving px (val)": ["val/flow_epe", "val/flow_epe_zero_baseline"],
-        "next-pose MSE (val)": ["val/ee_mse"],
+        "next-pose MSE (val)": ["val/ee_mse", "val/ee_mse_hold_baseline"],
         "scene depth MSE, cm^2 (val)": ["val/scene_depth_mse_cm2"],
         "insertion offset RMSE, mm (val)": ["val/insertion_rmse_mm"],
         "next reward RMSE (val)": ["val/reward_rmse"],
@@ -552,6 +552,7 @@ def representation_rows(representations: dict[str, Path]) -> list[dict]:
         "contact_auroc_ft_peak",
         "pairing_accuracy",
         "ee_mse",
+        "ee_mse_hold_baseline",
         "flow_epe",
         "flow_epe_zero_baseline",
         *(f"recon_{m}_mse" for m in MODALITIES),
@@ -577,8 +578,8 @@ def representation_table(rep_rows: list[dict]) -> str:
     lines = [
         "## Representations (held-out episodes, best validation epoch)",
         "",
-        "| representation | epoch | contact AUROC (peak-force peer) | pairing acc. | next-pose MSE"
-        " | flow EPE (px)"
+        "| representation | epoch | contact AUROC (peak-force peer) | pairing acc."
+        " | next-pose MSE (hold-pose peer) | flow EPE (px)"
         " | zero-flow EPE | hole-offset probe, mm: z+proprio / proprio / depth px+proprio / mean"
         " | input MSE (reconstruction) | train s |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|",
@@ -588,12 +589,14 @@ def representation_table(rep_rows: list[dict]) -> str:
         probe = "-"
         if r.get(f"{rep.PROBE}/latent") is not None:
             probe = " / ".join(f"{r[f'{rep.PROBE}/{k}']:.1f}" for k in rep.PROBE_COLUMNS)
-        contact = _fmt(r["contact_auroc"])
-        if r.get("contact_auroc_ft_peak") is not None:  # older runs did not score the peer
+        contact, pose = _fmt(r["contact_auroc"]), _fmt(r["ee_mse"], 4)
+        if r.get("contact_auroc_ft_peak") is not None:  # older runs did not score the peers
             contact += f" ({r['contact_auroc_ft_peak']:.3f})"
+        if r.get("ee_mse_hold_baseline") is not None:
+            pose += f" ({r['ee_mse_hold_baseline']:.5f})"
         lines.append(
             f"| {r['representation']} | {r['best_epoch']} | {contact} | "
-            f"{_fmt(r['pairing_accuracy'])} | {_fmt(r['ee_mse'], 4)} | {_fmt(r['flow_epe'])} | "
+            f"{_fmt(r['pairing_accuracy'])} | {pose} | {_fmt(r['flow_epe'])} | "
             f"{_fmt(r['flow_epe_zero_baseline'])} | {probe} | {', '.join(recon) or '-'} | "
             f"{r['train_seconds']:.0f} |"
         )

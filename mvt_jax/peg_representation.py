@@ -27,7 +27,7 @@ import optax
 import orbax.checkpoint as ocp
 from tqdm import tqdm
 
-from envs.peg_insertion import PegConfig, PegInsertion
+from envs.peg_insertion import PROPRIO_POSE, PegConfig, PegInsertion
 from mvt_jax import config as config_lib
 from mvt_jax import sharding
 from mvt_jax.config import require
@@ -102,6 +102,12 @@ def make_evaluate(model: MultimodalModel, loss_fn):
                 {**batch, "ft": batch["unpaired_ft"], "proprio": batch["unpaired_proprio"]},
             )["paired_logit"],
             "ee_se": jnp.mean(jnp.square(out["ee_next"] - batch["ee_next"]), axis=-1),
+            # A peer that learns nothing: the pose now, held (one control step moves the tip by
+            # at most the action's bounded delta, so this is a strong baseline; the mean pose of
+            # the data is the one a head that ignores z reaches).
+            "ee_hold_se": jnp.mean(
+                jnp.square(batch["proprio"][:, PROPRIO_POSE] - batch["ee_next"]), axis=-1
+            ),
         }
         if "scene_depth" in out:
             result["scene_depth_se"] = scene_depth_errors(
@@ -151,6 +157,7 @@ def validation_metrics(evaluate, params, data, index: np.ndarray, batch_size: in
                 np.mean(np.concatenate([out["paired_logit"] > 0, out["unpaired_logit"] <= 0]))
             ),
             ee_mse=float(np.mean(out["ee_se"])),
+            ee_mse_hold_baseline=float(np.mean(out["ee_hold_se"])),
         )
     if "scene_depth_se" in out:
         metrics["scene_depth_mse_cm2"] = float(np.mean(out["scene_depth_se"]))
@@ -419,6 +426,7 @@ def main(argv: list[str] | None = None) -> int:
         "val/contact_accuracy",
         "val/pairing_accuracy",
         "val/ee_mse",
+        "val/ee_mse_hold_baseline",
         "val/flow_epe",
         "val/flow_epe_zero_baseline",
     )

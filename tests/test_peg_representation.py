@@ -273,6 +273,7 @@ def test_reconstruction_baseline_decodes_its_inputs_and_learns(peg_data):
 
 
 def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, tmp_path):
+    from envs.peg_insertion import PROPRIO_POSE
     from mvt_jax.peg_representation import RepresentationConfig, auroc, load_representation, train
 
     cfg = RepresentationConfig(batch_size=8, epochs=2, learning_rate=1e-3)
@@ -295,6 +296,10 @@ def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, tmp_path
     ):
         assert np.isfinite(last[key]), key
     assert last["val/flow_epe_zero_baseline"] > 0
+    # the hold-pose peer, by hand: the pose in proprio now against the label one step later
+    val = peg_data["val_index"]
+    held = peg_data["proprio"][val][:, PROPRIO_POSE] - peg_data["ee_next"][val]
+    np.testing.assert_allclose(last["val/ee_mse_hold_baseline"], np.mean(held**2), rtol=1e-5)
     best = min(range(2), key=lambda i: history[i]["val/loss"])
     model, loaded, meta = load_representation(tmp_path / "rep")
     assert meta["epoch"] == best

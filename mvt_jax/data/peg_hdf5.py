@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.peg_insertion import PROPRIO_POSE
 from mvt_jax.data.peg import PegDataConfig, with_partners_and_split
 
 FIELDS = (
@@ -32,7 +33,6 @@ FIELDS = (
     "action",
 )
 FT_WINDOW = 32
-_YAW = 6  # index of yaw in proprio
 
 
 def _episode(path: Path) -> dict:
@@ -62,7 +62,7 @@ def _episode(path: Path) -> dict:
         "flow": raw["optical_flow"][now].astype(np.float32),
         "flow_mask": np.ones(raw["optical_flow"][now].shape[:3], np.uint8),
         "contact_next": contact[nxt],
-        "ee_next": np.concatenate([proprio[nxt, :3], proprio[nxt, _YAW : _YAW + 1]], axis=1),
+        "ee_next": proprio[nxt][:, PROPRIO_POSE],
     }
 
 
