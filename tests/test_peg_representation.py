@@ -182,6 +182,28 @@ def test_model_outputs_and_ablations(peg_data, cfg):
     np.testing.assert_array_equal(a, b)
 
 
+def test_next_pose_from_now_adds_the_pose_now_to_the_same_head(peg_data):
+    from envs.peg_insertion import PROPRIO_POSE
+
+    batch = jax.tree.map(jnp.asarray, batch_of(peg_data, np.arange(3)))
+    absolute = MultimodalModel(MultimodalConfig(fusion="deterministic"))
+    params = absolute.init(jax.random.PRNGKey(0), batch)["params"]
+    relative = MultimodalModel(MultimodalConfig(fusion="deterministic", next_pose_from_now=True))
+    # the same parameters: only the output's base changes
+    jax.tree.map(
+        lambda a, b: np.testing.assert_array_equal(a.shape, b.shape),
+        params,
+        relative.init(jax.random.PRNGKey(0), batch)["params"],
+    )
+    now = np.asarray(batch["proprio"])[:, PROPRIO_POSE]
+    np.testing.assert_allclose(
+        relative.apply({"params": params}, batch)["ee_next"],
+        absolute.apply({"params": params}, batch)["ee_next"] + now,
+        rtol=1e-6,
+        atol=1e-6,
+    )
+
+
 def test_bad_pairing_heads_are_refused():
     with pytest.raises(ValueError, match="pairing_hidden"):
         MultimodalConfig(pairing_hidden=(0,)).validate()

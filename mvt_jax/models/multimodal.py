@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from envs.peg_insertion import PROPRIO_POSE
 from mvt_jax.config import require
 
 MODALITIES = ("rgb", "depth", "ft", "proprio")
@@ -76,6 +77,11 @@ class MultimodalConfig:
     # some position in between, so z alone hides the very thing pairing asks about; this
     # statistic is what the product throws away (the exponent of the experts' agreement).
     pairing_disagreement: bool = False
+    # Not in the papers (False: their head predicts the next pose itself): the head predicts the
+    # change from the pose now (proprio's tip and yaw, PROPRIO_POSE), which is added back, so
+    # the label, loss and scores are unchanged. Holding the pose scores 20x below every model's
+    # absolute head at CPU size (RESULTS.md, session 22): that head spends itself copying it.
+    next_pose_from_now: bool = False
 
     def validate(self) -> None:
         # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
@@ -336,6 +342,8 @@ class MultimodalModel(nn.Module):
             "contact_logit": self.contact(feature)[:, 0],
             "ee_next": self.ee(feature),
         }
+        if self.config.next_pose_from_now:
+            out["ee_next"] = out["ee_next"] + batch["proprio"][:, PROPRIO_POSE]
         if "rgb" in self.config.modalities:
             out["flow"], out["flow_mask_logit"] = self.flow(feature, skips)
         if self.config.scene_depth_size:
