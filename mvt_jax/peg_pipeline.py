@@ -589,7 +589,7 @@ def representation_table(rep_rows: list[dict]) -> str:
         probe = "-"
         if r.get(f"{rep.PROBE}/latent") is not None:
             probe = " / ".join(f"{r[f'{rep.PROBE}/{k}']:.1f}" for k in rep.PROBE_COLUMNS)
-        contact, pose = _fmt(r["contact_auroc"]), _fmt(r["ee_mse"], 4)
+        contact, pose = _fmt(r["contact_auroc"]), _fmt(r["ee_mse"], 5)
         if r.get("contact_auroc_ft_peak") is not None:  # older runs did not score the peers
             contact += f" ({r['contact_auroc_ft_peak']:.3f})"
         if r.get("ee_mse_hold_baseline") is not None:
