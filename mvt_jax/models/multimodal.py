@@ -80,7 +80,8 @@ class MultimodalConfig:
     # Not in the papers (False: their head predicts the next pose itself): the head predicts the
     # change from the pose now (proprio's tip and yaw, PROPRIO_POSE), which is added back, so
     # the label, loss and scores are unchanged. Holding the pose scores 20x below every model's
-    # absolute head at CPU size (RESULTS.md, session 22): that head spends itself copying it.
+    # absolute head at CPU size, but this head, at the papers' weight, lands on the held pose
+    # and learns no motion; at 1e4 it does, and contact and pairing collapse (RESULTS.md, s. 22).
     next_pose_from_now: bool = False
 
     def validate(self) -> None:
