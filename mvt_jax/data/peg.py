@@ -16,6 +16,7 @@ the pairing objective. Train and validation are split by episode. Everything is 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 
@@ -57,8 +58,16 @@ class PegDataConfig:
         require(0.0 < self.val_fraction < 1.0, "data.val_fraction must be in (0, 1)")
 
 
-def _collect_chunk(env: PegInsertion, cfg: PegDataConfig, worlds: int):
-    """A jitted function key -> samples [worlds, T, ...] for `worlds` parallel episodes."""
+@functools.lru_cache(maxsize=4)
+def _collect_chunk(env_type: type[PegInsertion], env_cfg, cfg: PegDataConfig, worlds: int):
+    """A jitted function key -> samples [worlds, T, ...] for `worlds` parallel episodes.
+
+    Cached per (env class, env config, data config, worlds), an env being a function of its
+    config: collecting again in the same process (resuming a lost shard, checking a dataset)
+    reuses the compiled program. The persistent cache does not cover that case: a second
+    lowering in one process can differ in text from the first (RESULTS.md, session 18).
+    """
+    env = env_type(env_cfg)
 
     def episode_policy(key):
         k_kind, k_aim = jax.random.split(key)
@@ -164,7 +173,7 @@ def collect(
                 reused += 1
                 continue
         if collect_chunk is None:  # compiled only when a chunk is missing
-            collect_chunk = _collect_chunk(env, cfg, worlds)
+            collect_chunk = _collect_chunk(type(env), env.config, cfg, worlds)
         chunk_key = jax.random.fold_in(key, chunk)
         keys = sharding.shard_rows(jax.random.split(chunk_key, worlds), mesh)
         arrays = jax.device_get(collect_chunk(keys))
