@@ -93,6 +93,28 @@ def test_a_loaded_policy_reproduces_the_saved_actions(trained):
     assert ppo.latest_checkpoint(folder)[1] >= TINY.num_timesteps
 
 
+def test_with_run_evals_off_the_env_is_reset_for_training_only_and_trains_the_same(
+    trained, tmp_path
+):
+    """brax builds its Evaluator even with run_evals off, and the Evaluator resets its env when
+    built (for the peg env: MJX, rendering and the encoder compiled for nothing). ppo hands it
+    NothingToEvaluate instead: the real env is traced for the training reset alone, and the
+    policy is bit for bit the one trained with brax's evaluations on."""
+    resets = []
+
+    class CountingResets(TargetEnv):
+        def reset(self, rng):
+            resets.append(rng.shape)
+            return super().reset(rng)
+
+    policy_dir = ppo.train(CountingResets(), dataclasses.replace(TINY, run_evals=False), tmp_path)
+    assert len(resets) == 1, resets
+    expected = jax.tree.leaves(ppo.load_policy(trained[1])[1])
+    got = jax.tree.leaves(ppo.load_policy(policy_dir)[1])
+    for a, b in zip(expected, got, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_an_interrupted_run_resumes_from_its_last_checkpoint(trained, tmp_path):
     folder, _, _ = trained
     path, step = ppo.latest_checkpoint(folder)

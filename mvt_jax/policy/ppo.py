@@ -18,8 +18,10 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from brax.envs.base import Env, State
 from brax.training.acme import running_statistics
 from brax.training.agents.ppo import checkpoint as ppo_checkpoint
 from brax.training.agents.ppo import networks as ppo_networks
@@ -76,8 +78,9 @@ class PPOConfig:
     value_layers: tuple[int, ...] = (64, 64)
     num_evals: int = 10
     num_eval_envs: int = 16
-    # False skips brax's evaluation rollouts (one compile fewer): progress records then carry
-    # the training metrics only. The smoke presets use it; the scores come from evaluate.
+    # False skips brax's evaluation rollouts (their compile, and the eval env's reset: see
+    # NothingToEvaluate): progress records then carry the training metrics only. The smoke
+    # presets use it; the scores come from evaluate.
     run_evals: bool = True
     # Which params become the policy: "last" (the end of training) or "best_eval" (the
     # checkpoint brax's evaluation scored highest: early stopping on brax's eval episodes,
@@ -296,6 +299,37 @@ def phase(cfg: PPOConfig, done_steps: int) -> tuple[int, float]:
     return cfg.num_timesteps, cfg.learning_rate
 
 
+class NothingToEvaluate(Env):
+    """The eval env handed to brax when ppo.run_evals is off. brax 0.14.2 builds its Evaluator
+    either way, and the Evaluator resets its env once when built (acting.Evaluator.__init__),
+    which compiles and runs the whole reset (MJX, rendering, the frozen encoder) of
+    num_eval_envs worlds for nothing (the peg cpu-smoke PPO stage: 78 s with it, 35 s without,
+    on 2 CPU cores; RESULTS.md, session 24). This env's reset is a few zeros; brax never steps it, as it runs
+    no evaluation with run_evals off."""
+
+    def __init__(self, action_size: int):
+        self._action_size = action_size
+
+    def reset(self, rng: jax.Array) -> State:
+        zero = jnp.zeros(())
+        return State(pipeline_state=None, obs=jnp.zeros(1), reward=zero, done=zero)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        raise NotImplementedError("brax evaluates nothing with ppo.run_evals off")
+
+    @property
+    def observation_size(self) -> int:
+        return 1
+
+    @property
+    def action_size(self) -> int:
+        return self._action_size
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+
 def _brax_train(env, cfg, folder, seed, done_steps, target, learning_rate, restore, progress):
     """One brax PPO run from done_steps (restoring `restore`) to at least `target` steps; its
     checkpoints go to checkpoint_folder(folder, done_steps). Returns the final params."""
@@ -320,6 +354,7 @@ def _brax_train(env, cfg, folder, seed, done_steps, target, learning_rate, resto
         num_evals=cfg.num_evals,
         num_eval_envs=cfg.num_eval_envs,
         run_evals=cfg.run_evals,
+        eval_env=None if cfg.run_evals else NothingToEvaluate(env.action_size),
         deterministic_eval=True,
         progress_fn=progress,
         save_checkpoint_path=str(checkpoint_folder(folder, done_steps)),
