@@ -303,9 +303,9 @@ class NothingToEvaluate(Env):
     """The eval env handed to brax when ppo.run_evals is off. brax 0.14.2 builds its Evaluator
     either way, and the Evaluator resets its env once when built (acting.Evaluator.__init__),
     which compiles and runs the whole reset (MJX, rendering, the frozen encoder) of
-    num_eval_envs worlds for nothing (the peg cpu-smoke PPO stage: 78 s with it, 35 s without,
-    on 2 CPU cores; RESULTS.md, session 24). This env's reset is a few zeros; brax never steps it, as it runs
-    no evaluation with run_evals off."""
+    num_eval_envs worlds for nothing (in a cold peg cpu-smoke run on 2 CPU cores, 25 s of XLA
+    compile; RESULTS.md, session 24). This env's reset is a few zeros; brax never steps it, as
+    it runs no evaluation with run_evals off."""
 
     def __init__(self, action_size: int):
         self._action_size = action_size
