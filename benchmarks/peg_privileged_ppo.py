@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--minibatches", type=int, default=8)
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument(
-        "--evals", type=int, default=6, help="brax evaluations; 0: none (one compile fewer)"
+        "--evals", type=int, default=6, help="brax evaluations; 0: none (none compiled)"
     )
     parser.add_argument("--worlds", type=int, default=64, help="evaluation episodes")
     parser.add_argument("--steps", type=int, default=100, help="control steps per episode")
