@@ -327,7 +327,7 @@ class NothingToEvaluate(Env):
 
     @property
     def backend(self) -> str:
-        return "mjx"
+        return "none"  # no physics behind it
 
 
 def _brax_train(env, cfg, folder, seed, done_steps, target, learning_rate, restore, progress):
