@@ -5,6 +5,14 @@ which jax 0.10 removed (google/brax issue 671). `patch_brax()` puts back an equi
 NamedSharding, and only when the jax in use lacks the function; mvt_jax.policy calls it on import,
 so every use of brax's trainers in this project goes through it.
 
+Under jax >= 0.10 brax's evaluator also compiled its whole evaluation rollout twice per training
+run (20-35 s each on a 2-core CPU): its first call gets a donated env state fresh from an
+uncommitted reset and a weak-typed `std_eps` in the normaliser, every later call its own output,
+committed where the (pmap-replicated) policy parameters live, and strongly typed. `patch_brax()`
+therefore also strips weak types in the replica (as brax's training epoch does to its outputs)
+and places the evaluator's first env state where its parameters are, so all calls share one
+program.
+
 mujoco-mjx prints "Failed to import warp: ..." to stdout on import when the optional Warp backend
 is absent (it always is here: this project runs MJX's JAX implementation). `import_mjx_quietly()`
 moves those lines to the debug log; `import mvt_jax` runs it (and `envs` imports mvt_jax), so the
@@ -14,6 +22,7 @@ project's commands and tests never show them; a process that imports mjx itself 
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import logging
 import sys
@@ -36,17 +45,44 @@ def device_put_replicated(tree, devices, axis_name: str = BRAX_PMAP_AXIS):
     sharding = NamedSharding(Mesh(np.array(devices), (axis_name,)), PartitionSpec(axis_name))
 
     def put(leaf):
+        # Strongly typed, as brax's training epoch returns it: a weak-typed leaf (the normaliser's
+        # std_eps) would give its first evaluation a program of its own.
         leaf = jnp.asarray(leaf)
+        leaf = jnp.astype(leaf, leaf.dtype)
         return jax.device_put(jnp.broadcast_to(leaf, (len(devices), *leaf.shape)), sharding)
 
     return jax.tree.map(put, tree)
 
 
+def _first_state_placed_like_params(run_evaluation):
+    """brax's Evaluator.run_evaluation, its donated env state first put where the policy
+    parameters live: later calls get the previous call's output, committed there, and would
+    otherwise compile the evaluation rollout a second time."""
+
+    @functools.wraps(run_evaluation)
+    def run(self, policy_params, *args, **kwargs):
+        if not getattr(self, "_mvt_state_placed", False):
+            where = jax.tree.leaves(policy_params)[0].sharding
+            self._eval_state_to_donate = jax.device_put(self._eval_state_to_donate, where)
+            self._mvt_state_placed = True
+        return run_evaluation(self, policy_params, *args, **kwargs)
+
+    run.mvt_places_first_state = True
+    return run
+
+
 def patch_brax() -> bool:
-    """Installs device_put_replicated on jax if it is missing; True when it did."""
+    """Installs device_put_replicated on jax if it is missing (then also places the evaluator's
+    first state, see the module docstring); True when it installed them, False if already there."""
     if hasattr(jax, "device_put_replicated"):
         return False
     jax.device_put_replicated = device_put_replicated
+    # Imported here: `import mvt_jax` imports this module before mjx (see import_mjx_quietly).
+    from brax.training import acting
+
+    evaluator = acting.Evaluator
+    if not getattr(evaluator.run_evaluation, "mvt_places_first_state", False):
+        evaluator.run_evaluation = _first_state_placed_like_params(evaluator.run_evaluation)
     return True
 
 

@@ -47,6 +47,36 @@ def test_a_replicated_state_does_not_retrace_brax_s_pmap_on_its_own_output():
     np.testing.assert_array_equal(state, [[3.0, 3.0, 3.0]])
 
 
+def test_brax_s_evaluator_compiles_its_rollout_once_across_evaluations():
+    """brax's PPO evaluates the shim's replica first, then its training epochs' outputs; every
+    evaluation must reuse the first one's program (under jax >= 0.10 it compiled a second one,
+    20-35 s on a 2-core CPU, for a weak-typed normaliser leaf and an uncommitted env state)."""
+    from brax import envs
+    from brax.training import acting
+
+    compat.patch_brax()
+    devices = jax.local_devices()[:1]
+
+    def first_replica(tree):  # what brax's _unpmap hands the evaluator
+        return jax.tree.map(lambda x: x.addressable_shards[0].data.squeeze(0), tree)
+
+    # A weak-typed scalar, like brax's initial normaliser std_eps.
+    params = first_replica(compat.device_put_replicated({"w": jnp.zeros(1), "eps": 0.0}, devices))
+    assert not any(leaf.weak_type for leaf in jax.tree.leaves(params))
+
+    def make_policy(p):
+        return lambda obs, key: (obs["state"] * 0.0 + p["w"] + p["eps"], {})
+
+    env = envs.training.wrap(TargetEnv(), episode_length=5)
+    evaluator = acting.Evaluator(env, make_policy, 2, 5, 1, jax.random.PRNGKey(0))
+    step = jax.pmap(lambda t: jax.tree.map(lambda x: x + 1.0, t), axis_name=compat.BRAX_PMAP_AXIS)
+    replica = compat.device_put_replicated({"w": jnp.zeros(1), "eps": 0.0}, devices)
+    for _ in range(3):
+        evaluator.run_evaluation(first_replica(replica), {})
+        replica = step(replica)  # a training epoch's output, as brax evaluates next
+    assert evaluator._generate_eval_unroll._cache_size() == 1
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """PPO on the trivial task (through the shim), its folder and progress records."""
