@@ -6,12 +6,12 @@ NamedSharding, and only when the jax in use lacks the function; mvt_jax.policy c
 so every use of brax's trainers in this project goes through it.
 
 Under jax >= 0.10 brax's evaluator also compiled its whole evaluation rollout twice per training
-run (20-35 s each on a 2-core CPU): its first call gets a donated env state fresh from an
-uncommitted reset and a weak-typed `std_eps` in the normaliser, every later call its own output,
-committed where the (pmap-replicated) policy parameters live, and strongly typed. `patch_brax()`
-therefore also strips weak types in the replica (as brax's training epoch does to its outputs)
-and places the evaluator's first env state where its parameters are, so all calls share one
-program.
+run (~20 s each for the `quick` preset on a 2-core CPU): its first call gets a donated env state
+fresh from an uncommitted reset and a weak-typed `std_eps` in the normaliser, every later call
+its own output, committed where the (pmap-replicated) policy parameters live, and strongly typed.
+`patch_brax()` therefore also strips weak types in the replica (as brax's training epoch does to
+its outputs) and places the evaluator's first env state where its parameters are, so all calls
+share one program.
 
 mujoco-mjx prints "Failed to import warp: ..." to stdout on import when the optional Warp backend
 is absent (it always is here: this project runs MJX's JAX implementation). `import_mjx_quietly()`

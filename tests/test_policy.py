@@ -50,7 +50,8 @@ def test_a_replicated_state_does_not_retrace_brax_s_pmap_on_its_own_output():
 def test_brax_s_evaluator_compiles_its_rollout_once_across_evaluations():
     """brax's PPO evaluates the shim's replica first, then its training epochs' outputs; every
     evaluation must reuse the first one's program (under jax >= 0.10 it compiled a second one,
-    20-35 s on a 2-core CPU, for a weak-typed normaliser leaf and an uncommitted env state)."""
+    ~20 s for the quick preset on a 2-core CPU, for a weak-typed normaliser leaf and an
+    uncommitted env state)."""
     from brax import envs
     from brax.training import acting
 
