@@ -55,34 +55,32 @@ def device_put_replicated(tree, devices, axis_name: str = BRAX_PMAP_AXIS):
 
 
 def _first_state_placed_like_params(run_evaluation):
-    """brax's Evaluator.run_evaluation, its donated env state first put where the policy
-    parameters live: later calls get the previous call's output, committed there, and would
-    otherwise compile the evaluation rollout a second time."""
+    """brax's Evaluator.run_evaluation, its donated env state put where the policy parameters
+    live: later calls get the previous call's output, committed there (so the put is then the
+    array itself), and the first call would otherwise compile the evaluation rollout for a
+    state laid out elsewhere."""
 
     @functools.wraps(run_evaluation)
     def run(self, policy_params, *args, **kwargs):
-        if not getattr(self, "_mvt_state_placed", False):
-            where = jax.tree.leaves(policy_params)[0].sharding
-            self._eval_state_to_donate = jax.device_put(self._eval_state_to_donate, where)
-            self._mvt_state_placed = True
+        where = jax.tree.leaves(policy_params)[0].sharding
+        self._eval_state_to_donate = jax.device_put(self._eval_state_to_donate, where)
         return run_evaluation(self, policy_params, *args, **kwargs)
 
-    run.mvt_places_first_state = True
     return run
 
 
 def patch_brax() -> bool:
-    """Installs device_put_replicated on jax if it is missing (then also places the evaluator's
-    first state, see the module docstring); True when it installed them, False if already there."""
+    """Installs device_put_replicated on jax if it is missing, and with it the evaluator's state
+    placement (see the module docstring); True when it installed them, False if already there."""
     if hasattr(jax, "device_put_replicated"):
         return False
     jax.device_put_replicated = device_put_replicated
     # Imported here: `import mvt_jax` imports this module before mjx (see import_mjx_quietly).
     from brax.training import acting
 
-    evaluator = acting.Evaluator
-    if not getattr(evaluator.run_evaluation, "mvt_places_first_state", False):
-        evaluator.run_evaluation = _first_state_placed_like_params(evaluator.run_evaluation)
+    acting.Evaluator.run_evaluation = _first_state_placed_like_params(
+        acting.Evaluator.run_evaluation
+    )
     return True
 
 

@@ -62,8 +62,8 @@ def test_brax_s_evaluator_compiles_its_rollout_once_across_evaluations():
         return jax.tree.map(lambda x: x.addressable_shards[0].data.squeeze(0), tree)
 
     # A weak-typed scalar, like brax's initial normaliser std_eps.
-    params = first_replica(compat.device_put_replicated({"w": jnp.zeros(1), "eps": 0.0}, devices))
-    assert not any(leaf.weak_type for leaf in jax.tree.leaves(params))
+    replica = compat.device_put_replicated({"w": jnp.zeros(1), "eps": 0.0}, devices)
+    assert not any(leaf.weak_type for leaf in jax.tree.leaves(first_replica(replica)))
 
     def make_policy(p):
         return lambda obs, key: (obs["state"] * 0.0 + p["w"] + p["eps"], {})
@@ -71,7 +71,6 @@ def test_brax_s_evaluator_compiles_its_rollout_once_across_evaluations():
     env = envs.training.wrap(TargetEnv(), episode_length=5)
     evaluator = acting.Evaluator(env, make_policy, 2, 5, 1, jax.random.PRNGKey(0))
     step = jax.pmap(lambda t: jax.tree.map(lambda x: x + 1.0, t), axis_name=compat.BRAX_PMAP_AXIS)
-    replica = compat.device_put_replicated({"w": jnp.zeros(1), "eps": 0.0}, devices)
     for _ in range(3):
         evaluator.run_evaluation(first_replica(replica), {})
         replica = step(replica)  # a training epoch's output, as brax evaluates next
