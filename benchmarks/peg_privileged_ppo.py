@@ -103,8 +103,13 @@ def main(argv: list[str] | None = None) -> int:
         policy_dir = ppo.train(wrapped, cfg, Path(folder), seed=args.seed)
         train_seconds = time.perf_counter() - start
         curve = [
-            {"step": r["step"], "eval_reward": r.get("eval/episode_reward")}
+            {
+                "step": r["step"],
+                "eval_reward": r.get("eval/episode_reward"),
+                "train_reward": r.get("episode/sum_reward"),
+            }
             for r in map(json.loads, (Path(folder) / "progress.jsonl").read_text().splitlines())
+            if "eval/episode_reward" in r or "episode/sum_reward" in r
         ]
         act = ppo.load_policy(policy_dir)[0]
     policies = {

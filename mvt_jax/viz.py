@@ -105,19 +105,30 @@ def save_gif(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 4) -> P
 
 
 def ppo_curve(progress: Path, path: Path) -> Path | None:
-    """PPO's evaluation reward (mean over the eval envs, one episode each) against env steps."""
+    """PPO's reward against env steps: brax's evaluations (deterministic policy, one episode per
+    eval env) and its training episodes (stochastic policy, the last 100 finished), whichever the
+    run recorded."""
     if not Path(progress).exists():
         return None
     records = [json.loads(line) for line in Path(progress).read_text().splitlines() if line]
-    records = [r for r in records if "eval/episode_reward" in r]
-    if not records:
+    series = {
+        "eval episodes": "eval/episode_reward",
+        "training episodes": "episode/sum_reward",
+    }
+    curves = {}
+    for label, key in series.items():
+        points = sorted((r["step"], r[key]) for r in records if key in r)
+        if points:
+            curves[label] = points
+    if not curves:
         return None
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(4.5, 3))
-    steps = [r["step"] for r in records]
-    ax.plot(steps, [r["eval/episode_reward"] for r in records], "o-")
+    for label, points in curves.items():
+        ax.plot(*zip(*points, strict=True), "o-", label=label, markersize=3)
     ax.set_xlabel("env steps")
-    ax.set_ylabel("eval episode reward")
+    ax.set_ylabel("episode reward")
+    ax.legend(fontsize=7)
     ax.set_title(path.stem, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=80)

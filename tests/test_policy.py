@@ -77,6 +77,11 @@ def test_brax_s_evaluator_compiles_its_rollout_once_across_evaluations():
     assert evaluator._generate_eval_unroll._cache_size() == 1
 
 
+def evaluations(records):
+    """The records of brax's evaluations (the others report its training episodes)."""
+    return [r for r in records if "eval/episode_reward" in r]
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """PPO on the trivial task (through the shim), its folder and progress records."""
@@ -96,10 +101,29 @@ def test_importing_the_project_keeps_mjx_s_warp_notice_off_stdout():
 
 def test_ppo_learns_the_trivial_task(trained):
     _, _, records = trained
-    rewards = [r["eval/episode_reward"] for r in records]
+    rewards = [r["eval/episode_reward"] for r in evaluations(records)]
     # Random actions in [-1, 1] score E[(a - t)^2] = 2/3 per step, i.e. about -13 per 20 steps.
     assert rewards[0] < -5.0
     assert rewards[-1] > -2.0, rewards
+    # brax's training episodes are recorded too (the reward curve when evaluations are off):
+    # about training_curve_points records, steps rising, the stochastic policy learning.
+    train = [(r["step"], r["episode/sum_reward"]) for r in records if "episode/sum_reward" in r]
+    assert TINY.training_curve_points // 2 <= len(train) <= TINY.training_curve_points + 1, train
+    assert [s for s, _ in train] == sorted(s for s, _ in train)
+    assert train[0][1] < -5.0 and train[-1][1] > -3.0, train
+
+
+def test_the_reward_curve_draws_evaluations_and_training_episodes(trained, tmp_path):
+    from mvt_jax import viz
+
+    folder, _, _ = trained
+    assert viz.ppo_curve(folder / "progress.jsonl", tmp_path / "curve.png").stat().st_size > 0
+    # A run without brax's evaluations still gets its curve from the training episodes.
+    only_training = tmp_path / "progress.jsonl"
+    only_training.write_text('{"step": 10, "episode/sum_reward": -3.0}\n{"step": 20}\n')
+    assert viz.ppo_curve(only_training, tmp_path / "train.png").exists()
+    only_training.write_text('{"step": 10, "training/sps": 5.0}\n')
+    assert viz.ppo_curve(only_training, tmp_path / "none.png") is None
 
 
 def test_a_loaded_policy_reproduces_the_saved_actions(trained):
@@ -155,6 +179,7 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(trained, tmp_path):
     cfg = dataclasses.replace(TINY, num_timesteps=step + more, num_evals=2)
     records = []
     ppo.train(TargetEnv(), cfg, tmp_path, seed=0, log=records.append)
+    records = evaluations(records)
     assert records[0]["step"] == step  # starts where the checkpoint left off
     assert records[0]["eval/episode_reward"] > -2.0  # with the trained policy
     assert records[-1]["step"] >= step + more
@@ -174,7 +199,7 @@ def test_the_adaptive_kl_schedule_moves_the_learning_rate_and_still_learns(tmp_p
     ppo.train(TargetEnv(), cfg, tmp_path, seed=0, log=records.append)
     rates = [r["training/learning_rate"] for r in records if "training/learning_rate" in r]
     assert rates and not np.allclose(rates, cfg.learning_rate), rates
-    assert records[-1]["eval/episode_reward"] > -2.0, records[-1]
+    assert evaluations(records)[-1]["eval/episode_reward"] > -2.0, records[-1]
 
 
 def test_a_late_learning_rate_trains_a_second_phase_from_the_first_one_s_checkpoint(tmp_path):
@@ -192,7 +217,7 @@ def test_a_late_learning_rate_trains_a_second_phase_from_the_first_one_s_checkpo
     (second,) = (tmp_path / "checkpoints").glob("from-*")
     assert int(second.name.removeprefix("from-")) >= 20_000
     assert ppo.latest_checkpoint(tmp_path)[1] == steps[-1]
-    assert records[-1]["eval/episode_reward"] > -2.0, records[-1]
+    assert evaluations(records)[-1]["eval/episode_reward"] > -2.0, records[-1]
 
 
 def test_bad_ppo_configs_are_refused_before_training():
@@ -208,6 +233,8 @@ def test_bad_ppo_configs_are_refused_before_training():
         dataclasses.replace(TINY, max_grad_norm=-1.0).validate()
     with pytest.raises(ValueError, match="late_learning_rate"):
         dataclasses.replace(TINY, late_learning_rate=-1e-4).validate()
+    with pytest.raises(ValueError, match="training_curve_points"):
+        dataclasses.replace(TINY, training_curve_points=-1).validate()
     with pytest.raises(ValueError, match="late_from"):
         dataclasses.replace(TINY, late_from=1.0).validate()
     with pytest.raises(ValueError, match="ppo.select must be one of"):

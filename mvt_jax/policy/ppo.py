@@ -4,7 +4,8 @@ policy saved and reloaded through orbax.
 A run of `train` writes into its folder:
   checkpoints/<step>/   brax's own per-evaluation checkpoints (normaliser, policy, value params)
   policy/               the final parameters and policy.json (what load_policy rebuilds)
-  progress.jsonl        one record per evaluation (step, eval reward, steps/s)
+  progress.jsonl        one record per evaluation (step, eval reward, losses, steps/s) and
+                        per stretch of brax's training episodes (`episode/sum_reward` ...)
 An interrupted run restarts from its newest checkpoint for the remaining steps (the optimiser's
 moments start again; brax does not save them).
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -82,6 +84,10 @@ class PPOConfig:
     # NothingToEvaluate): progress records then carry the training metrics only. The smoke
     # presets use it; the scores come from evaluate.
     run_evals: bool = True
+    # Records of brax's training episodes (stochastic policy, the mean of the last 100 finished)
+    # per run, as `episode/sum_reward` ... in progress.jsonl: the reward curve without brax's
+    # evaluations, for one host callback per training step. 0: none.
+    training_curve_points: int = 20
     # Which params become the policy: "last" (the end of training) or "best_eval" (the
     # checkpoint brax's evaluation scored highest: early stopping on brax's eval episodes,
     # which are not the evaluate stage's; needs run_evals). PPO here can peak, then fall.
@@ -104,6 +110,7 @@ class PPOConfig:
         ):
             require(getattr(self, name) >= 1, f"ppo.{name} must be >= 1, got {getattr(self, name)}")
         require(self.num_evals >= 1, "ppo.num_evals must be >= 1")
+        require(self.training_curve_points >= 0, "ppo.training_curve_points must be >= 0 (0: off)")
         require(self.learning_rate > 0, "ppo.learning_rate must be > 0")
         require(
             self.learning_rate_schedule in LR_SCHEDULES,
@@ -257,22 +264,24 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
     bar = tqdm(total=cfg.num_timesteps, initial=done_steps, desc=desc, unit="step")
     clock = {"start": time.perf_counter(), "last": done_steps}
 
+    lock = threading.Lock()  # brax reports training episodes from its callback threads
+
     def progress(step, metrics):
-        now = time.perf_counter()
         total = done_steps + int(step)  # the phase's own steps count from done_steps
-        record = {
-            "step": total,
-            "seconds": now - clock["start"],
-            **{k: float(v) for k, v in metrics.items() if np.ndim(v) == 0},
-        }
-        with open(folder / "progress.jsonl", "a") as f:
-            f.write(json.dumps(record) + "\n")
-        log(record)
-        bar.update(total - clock["last"])
-        clock["last"] = total
-        reward = record.get("eval/episode_reward")
-        if reward is not None:
-            bar.set_postfix_str(f"eval reward {reward:.1f}")
+        with lock:
+            record = {
+                "step": total,
+                "seconds": time.perf_counter() - clock["start"],
+                **{k: float(v) for k, v in metrics.items() if np.ndim(v) == 0},
+            }
+            with open(folder / "progress.jsonl", "a") as f:
+                f.write(json.dumps(record) + "\n")
+            log(record)
+            bar.update(max(0, total - clock["last"]))
+            clock["last"] = max(total, clock["last"])
+            for key, name in (("eval/episode_reward", "eval"), ("episode/sum_reward", "train")):
+                if key in record:
+                    bar.set_postfix_str(f"{name} reward {record[key]:.1f}")
 
     folder.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -355,6 +364,8 @@ def _brax_train(env, cfg, folder, seed, done_steps, target, learning_rate, resto
         num_eval_envs=cfg.num_eval_envs,
         run_evals=cfg.run_evals,
         eval_env=None if cfg.run_evals else NothingToEvaluate(env.action_size),
+        log_training_metrics=cfg.training_curve_points > 0,
+        training_metrics_steps=max(1, (target - done_steps) // max(cfg.training_curve_points, 1)),
         deterministic_eval=True,
         progress_fn=progress,
         save_checkpoint_path=str(checkpoint_folder(folder, done_steps)),
