@@ -149,7 +149,7 @@ PRESETS = {
         ),
         # PPO at 3e-4: at 1e-3 it reached 0.26 of perfect even on the privileged state, 0.98 at
         # 3e-4; on the latent 0.61 against 0.54 (RESULTS.md, session 7). Without brax's
-        # evaluations (their rollout's compile and runs took ~45 s of PPO's 383 s on 2 cores,
+        # evaluations (their compiles and runs took ~64 s of a 601 s PPO stage on 2 cores,
         # RESULTS.md session 27): the curve shows the training episodes, the evaluate stage
         # scores the policy.
         ppo=ppo.PPOConfig(num_timesteps=400_000, num_evals=5, learning_rate=3e-4, run_evals=False),
