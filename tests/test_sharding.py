@@ -44,6 +44,10 @@ def test_ppo_runs_and_learns_on_two_devices_on_state_and_on_a_latent():
     latent = result["latent_rewards"]  # the same task seen through a frozen encoder
     assert result["latent_size"] == 3
     assert latent[0] < -5.0 and latent[-1] > -2.0, latent
+    # The training-episode records count the env steps of both devices, as on one device.
+    steps = result["training_episode_steps"]
+    assert steps == sorted(steps) and len(steps) >= 10, steps
+    assert 0.9 * result["num_timesteps"] <= steps[-1] <= 1.1 * result["num_timesteps"], steps
     assert "divisible by the 2 local devices" in result["bad_split"]
 
 

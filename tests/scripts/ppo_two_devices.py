@@ -41,13 +41,18 @@ def main() -> None:
         bad_split = "no error"
     except ValueError as exc:
         bad_split = str(exc)
-    rewards = [r["eval/episode_reward"] for r in records]
-    latent_rewards = [r["eval/episode_reward"] for r in latent_records]
+    rewards = [r["eval/episode_reward"] for r in records if "eval/episode_reward" in r]
+    latent_rewards = [
+        r["eval/episode_reward"] for r in latent_records if "eval/episode_reward" in r
+    ]
     print(
         json.dumps(
             {
                 "rewards": rewards,
                 "latent_rewards": latent_rewards,
+                # brax's training-episode records: both devices' callbacks count their steps
+                "training_episode_steps": [r["step"] for r in records if "episode/sum_reward" in r],
+                "num_timesteps": cfg.num_timesteps,
                 "latent_size": latent_env.observation_size["state"][0],
                 "bad_split": bad_split,
             }
