@@ -105,11 +105,11 @@ def main(argv: list[str] | None = None) -> int:
         curve = [
             {
                 "step": r["step"],
-                "eval_reward": r.get("eval/episode_reward"),
-                "train_reward": r.get("episode/sum_reward"),
+                "eval_reward": r.get(ppo.EVAL_REWARD),
+                "train_reward": r.get(ppo.TRAINING_REWARD),
             }
             for r in map(json.loads, (Path(folder) / "progress.jsonl").read_text().splitlines())
-            if "eval/episode_reward" in r or "episode/sum_reward" in r
+            if ppo.EVAL_REWARD in r or ppo.TRAINING_REWARD in r
         ]
         act = ppo.load_policy(policy_dir)[0]
     policies = {

@@ -86,7 +86,7 @@ def train_ppo(folder: Path, name: str, env, cfg, out: Path, seed: int) -> Path:
         log=lambda r: log_metrics(folder, dict(r, stage="ppo", policy=name)),
         desc=name,
     )
-    viz.ppo_curve(out / "progress.jsonl", folder / "figures" / f"{name}.png")
+    viz.ppo_curve(out / "progress.jsonl", folder / "figures" / f"{name}.png", ppo.REWARD_CURVES)
     return policy
 
 

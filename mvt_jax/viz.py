@@ -104,17 +104,12 @@ def save_gif(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 4) -> P
     return path
 
 
-def ppo_curve(progress: Path, path: Path) -> Path | None:
-    """PPO's reward against env steps: brax's evaluations (deterministic policy, one episode per
-    eval env) and its training episodes (stochastic policy, the last 100 finished), whichever the
-    run recorded."""
+def ppo_curve(progress: Path, path: Path, series: dict[str, str]) -> Path | None:
+    """PPO's reward against env steps, one line per {label: progress.jsonl key} of `series`
+    (mvt_jax.policy.ppo.REWARD_CURVES) that the run recorded."""
     if not Path(progress).exists():
         return None
     records = [json.loads(line) for line in Path(progress).read_text().splitlines() if line]
-    series = {
-        "eval episodes": "eval/episode_reward",
-        "training episodes": "episode/sum_reward",
-    }
     curves = {}
     for label, key in series.items():
         points = sorted((r["step"], r[key]) for r in records if key in r)

@@ -117,13 +117,16 @@ def test_the_reward_curve_draws_evaluations_and_training_episodes(trained, tmp_p
     from mvt_jax import viz
 
     folder, _, _ = trained
-    assert viz.ppo_curve(folder / "progress.jsonl", tmp_path / "curve.png").stat().st_size > 0
+    curves = ppo.REWARD_CURVES
+    drawn = viz.ppo_curve(folder / "progress.jsonl", tmp_path / "curve.png", curves)
+    assert drawn.stat().st_size > 0
+    assert set(curves.values()) == {"eval/episode_reward", "episode/sum_reward"}
     # A run without brax's evaluations still gets its curve from the training episodes.
     only_training = tmp_path / "progress.jsonl"
     only_training.write_text('{"step": 10, "episode/sum_reward": -3.0}\n{"step": 20}\n')
-    assert viz.ppo_curve(only_training, tmp_path / "train.png").exists()
+    assert viz.ppo_curve(only_training, tmp_path / "train.png", curves).exists()
     only_training.write_text('{"step": 10, "training/sps": 5.0}\n')
-    assert viz.ppo_curve(only_training, tmp_path / "none.png") is None
+    assert viz.ppo_curve(only_training, tmp_path / "none.png", curves) is None
 
 
 def test_a_loaded_policy_reproduces_the_saved_actions(trained):

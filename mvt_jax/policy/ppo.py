@@ -46,6 +46,11 @@ LR_SCHEDULES = {
 
 
 SELECTIONS = ("last", "best_eval")
+# progress.jsonl's reward keys: brax's evaluations (deterministic policy, one episode per eval
+# env) and its training episodes (stochastic policy, the mean of the last 100 finished).
+EVAL_REWARD = "eval/episode_reward"
+TRAINING_REWARD = "episode/sum_reward"
+REWARD_CURVES = {"eval episodes": EVAL_REWARD, "training episodes": TRAINING_REWARD}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,8 +217,8 @@ def eval_rewards(folder: Path) -> dict[int, float]:
     rewards = {}
     for line in progress.read_text().splitlines() if progress.exists() else []:
         record = json.loads(line)
-        if "eval/episode_reward" in record:
-            rewards[record["step"]] = record["eval/episode_reward"]
+        if EVAL_REWARD in record:
+            rewards[record["step"]] = record[EVAL_REWARD]
     return rewards
 
 
@@ -279,7 +284,7 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
             log(record)
             bar.update(max(0, total - clock["last"]))
             clock["last"] = max(total, clock["last"])
-            for key, name in (("eval/episode_reward", "eval"), ("episode/sum_reward", "train")):
+            for name, key in (("eval", EVAL_REWARD), ("train", TRAINING_REWARD)):
                 if key in record:
                     bar.set_postfix_str(f"{name} reward {record[key]:.1f}")
 
@@ -365,7 +370,8 @@ def _brax_train(env, cfg, folder, seed, done_steps, target, learning_rate, resto
         run_evals=cfg.run_evals,
         eval_env=None if cfg.run_evals else NothingToEvaluate(env.action_size),
         log_training_metrics=cfg.training_curve_points > 0,
-        training_metrics_steps=max(1, (target - done_steps) // max(cfg.training_curve_points, 1)),
+        # brax logs every training step when this is 0 or None
+        training_metrics_steps=(target - done_steps) // max(cfg.training_curve_points, 1),
         deterministic_eval=True,
         progress_fn=progress,
         save_checkpoint_path=str(checkpoint_folder(folder, done_steps)),
