@@ -134,9 +134,8 @@ PRESETS = {
     ),
     # The CPU default (at most 10 minutes on 2 cores): the joint VAE (procedure 1), then PPO on
     # its latent. Sub-pixel upsampling trains the VAE ~2x faster than transposed convolutions on
-    # a CPU, and a decoder of half the report's widths ~1.7x faster again; PPO gets 400k steps
-    # (8 min 28 s in all from a cold compilation cache, with the CPU's gradient slices; the VAE
-    # 0.64 of perfect, PPO on its latent 0.59; RESULTS.md, sessions 6, 7, 17 and 18).
+    # a CPU, and a decoder of half the report's widths ~1.7x faster again (RESULTS.md, sessions
+    # 6, 7, 17 and 18).
     "quick": lambda: _preset(
         "quick",
         env=_QUICK_ENV,
@@ -148,11 +147,20 @@ PRESETS = {
             models=("vae1",), epochs=30, vae=QUICK_VAE, **_LEARNING_STUDY, l2=0.0
         ),
         # PPO at 3e-4: at 1e-3 it reached 0.26 of perfect even on the privileged state, 0.98 at
-        # 3e-4; on the latent 0.61 against 0.54 (RESULTS.md, session 7). Without brax's
+        # 3e-4; on the latent 0.61 against 0.54 (RESULTS.md, session 7). The gradient clipped at
+        # 1.0, as in `gpu`: unclipped, the training episodes' reward fell 23-62% from its peak in
+        # 3 of 6 runs (seeds 0-2, 200k and 400k steps; 0.25-0.61 of perfect), clipped it rose to
+        # the end in all 3 and 200k steps scored 0.53-0.58 (RESULTS.md, session 28). Without brax's
         # evaluations (their compiles and runs took ~64 s of a 601 s PPO stage on 2 cores,
         # RESULTS.md session 27): the curve shows the training episodes, the evaluate stage
         # scores the policy.
-        ppo=ppo.PPOConfig(num_timesteps=400_000, num_evals=5, learning_rate=3e-4, run_evals=False),
+        ppo=ppo.PPOConfig(
+            num_timesteps=200_000,
+            num_evals=5,
+            learning_rate=3e-4,
+            max_grad_norm=1.0,
+            run_evals=False,
+        ),
     ),
     # Ma's study as the report ran it (all four models, 150 epochs, Adam 1e-4, KL weight 8,
     # ReLU image output) at 64x64, then PPO (4,096 envs) on the latent, privileged state, pixels.
