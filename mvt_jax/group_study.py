@@ -19,7 +19,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 
 from envs.conversation import wrap_angle
 from mvt_jax import augment, losses, pretrain
@@ -182,9 +181,7 @@ def save_checkpoint(folder: Path, name: str, cfg: StudyConfig, image_shape, para
     """Writes folder/params (orbax) and folder/model.json (what load_checkpoint rebuilds)."""
     folder = Path(folder).resolve()
     folder.mkdir(parents=True, exist_ok=True)
-    checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(folder / "params", params, force=True)
-    checkpointer.wait_until_finished()
+    pretrain.save_params(folder / "params", params)
     meta = {"model": name, "image_shape": list(image_shape), "study": config_lib.to_dict(cfg)}
     (folder / "model.json").write_text(json.dumps(dict(meta, **extra), indent=2))
 
@@ -198,8 +195,7 @@ def load_checkpoint(folder: str | Path):
     cfg = config_lib.from_dict(StudyConfig, meta["study"])
     image_shape = tuple(meta["image_shape"])
     model = build_model(meta["model"], cfg, image_shape)
-    target = init_params(model, image_shape, 0)
-    params = ocp.StandardCheckpointer().restore(folder / "params", target)
+    params = pretrain.restore_params(folder / "params", lambda: init_params(model, image_shape, 0))
     return meta["model"], model, params, meta
 
 

@@ -24,7 +24,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from tqdm import tqdm
 
 from envs.peg_insertion import PROPRIO_POSE, PegConfig, PegInsertion
@@ -44,7 +43,14 @@ from mvt_jax.models.multimodal import (
     representation_loss,
     scene_depth_errors,
 )
-from mvt_jax.pretrain import TrainState, make_epoch, padded_batches, shuffled_batches
+from mvt_jax.pretrain import (
+    TrainState,
+    make_epoch,
+    padded_batches,
+    restore_params,
+    save_params,
+    shuffled_batches,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -353,9 +359,7 @@ def train(
 
 def save_representation(folder: Path, cfg: RepresentationConfig, params, extra: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(folder / "params", params, force=True)
-    checkpointer.wait_until_finished()
+    save_params(folder / "params", params)
     meta = {"representation": config_lib.to_dict(cfg), **extra}
     (folder / "model.json").write_text(json.dumps(meta, indent=2))
 
@@ -376,13 +380,9 @@ def load_representation(folder: str | Path):
         "proprio": jnp.zeros((1, 8)),
         "action": jnp.zeros((1, cfg.model.action_dim)),
     }
-    shapes = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), sample)["params"])
-    # Placed on this host's first device, not where the checkpoint was saved: without a
-    # sharding orbax takes the saved one, and a representation trained on a GPU would not
-    # load on a CPU.
-    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    target = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=here), shapes)
-    params = ocp.StandardCheckpointer().restore(folder / "params", target)
+    params = restore_params(
+        folder / "params", lambda: model.init(jax.random.PRNGKey(0), sample)["params"]
+    )
     return model, params, meta
 
 

@@ -5,7 +5,8 @@ A model plugs in through one pure function
     per_sample_terms(params, images, targets, rng, train) -> {term: [B]}
 and a weight per term; the loss is the weighted sum of the terms' batch means plus
 l2 * regulariser(params). Parameters can be frozen by top-level module name
-(optax.multi_transform with zero updates, so frozen parameters stay bit-identical).
+(optax.multi_transform with zero updates, so frozen parameters stay bit-identical). Trained
+parameters are saved and restored with orbax (save_params, restore_params).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import orbax.checkpoint as ocp
 from flax import struct
 from tqdm import tqdm
 
@@ -235,6 +237,27 @@ def make_validate(terms_fn: TermsFn, scan: bool | None = None):
         return finish(jax.tree.map(lambda *v: sum(v), *parts), jnp.asarray(mask))
 
     return looped
+
+
+def save_params(path, params) -> None:
+    """Writes params to the orbax checkpoint folder `path`, replacing one that is there."""
+    checkpointer = ocp.StandardCheckpointer()
+    checkpointer.save(path, params, force=True)
+    checkpointer.wait_until_finished()
+
+
+def restore_params(path, init_fn: Callable[[], Any]):
+    """The params saved at `path`, shaped like `init_fn()`'s, on this host's first device.
+
+    init_fn is only traced (jax.eval_shape): an eager flax init would compile every initialiser
+    and layer op by op, seconds on a CPU, for values the checkpoint replaces. The device is
+    named because without a sharding orbax takes the saved one, and params trained on a GPU
+    would not load on a CPU."""
+    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree.map(
+        lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=here), jax.eval_shape(init_fn)
+    )
+    return ocp.StandardCheckpointer().restore(path, target)
 
 
 def shuffled_batches(rng: np.random.Generator, indices: np.ndarray, batch_size: int) -> np.ndarray:

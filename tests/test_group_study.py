@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 
 import chex
 import jax
@@ -255,6 +256,28 @@ def test_checkpoint_round_trip_gives_identical_predictions(tiny_data, tmp_path):
         )
     with pytest.raises(ValueError, match="not a model checkpoint"):
         group_study.load_checkpoint(tmp_path)
+
+
+def test_loading_a_checkpoint_compiles_nothing(tmp_path):
+    # An eager flax init as the restore target compiled every initialiser and layer op by op,
+    # ~90 programs and seconds on a CPU, in each process that loads a model. 48x48: a shape no
+    # other test initialises eagerly, so such an init would compile here; jit builds the params.
+    shape = (48, 48)
+    model = group_study.build_model("vae1", CFG, shape)
+    params = jax.jit(lambda: group_study.init_params(model, shape, 0))()
+    group_study.save_checkpoint(tmp_path, "vae1", CFG, shape, params, {})
+    compiled = []
+    handler = logging.Handler()
+    handler.emit = lambda record: compiled.append(record.getMessage())
+    dispatch = logging.getLogger("jax._src.dispatch")
+    dispatch.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            _, _, loaded, _ = group_study.load_checkpoint(tmp_path)
+    finally:
+        dispatch.removeHandler(handler)
+    assert not [m for m in compiled if "XLA compilation" in m], compiled
+    assert _equal(loaded, params)
 
 
 def test_vae2_and_vae3_share_one_image_branch_across_calls(tiny_data, tmp_path, capsys):
