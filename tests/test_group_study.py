@@ -274,9 +274,12 @@ def test_loading_a_checkpoint_compiles_nothing(tmp_path):
     try:
         with jax.log_compiles(True):
             _, _, loaded, _ = group_study.load_checkpoint(tmp_path)
+            during_load = [m for m in compiled if "XLA compilation" in m]
+            jax.jit(lambda x: x * 3.0 + 1.0)(jnp.ones(7))  # a compile the capture must see
     finally:
         dispatch.removeHandler(handler)
-    assert not [m for m in compiled if "XLA compilation" in m], compiled
+    assert not during_load, during_load
+    assert any("XLA compilation" in m for m in compiled), compiled
     assert _equal(loaded, params)
 
 
