@@ -260,7 +260,7 @@ def test_checkpoint_round_trip_gives_identical_predictions(tiny_data, tmp_path):
 
 def test_loading_a_checkpoint_compiles_nothing(tmp_path):
     # An eager flax init as the restore target compiled every initialiser and layer op by op,
-    # ~90 programs and seconds on a CPU, in each process that loads a model. 48x48: a shape no
+    # (92 programs, 16.8 s for the quick VAE) in each process that loads a model. 48x48: a shape no
     # other test initialises eagerly, so such an init would compile here; jit builds the params.
     shape = (48, 48)
     model = group_study.build_model("vae1", CFG, shape)
