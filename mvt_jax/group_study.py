@@ -97,6 +97,11 @@ class StudyConfig:
         require(self.image_l2 is None or self.image_l2 >= 0, "study.image_l2 must be >= 0")
         self.vae.validate()
         self.cnn.validate()
+        require(
+            self.vae.action_head == "angle" or self.action_loss == "wrapped",
+            "study.vae.action_head='vector' predicts a direction: it needs "
+            f"study.action_loss='wrapped', got {self.action_loss!r}",
+        )
 
 
 def build_model(name: str, cfg: StudyConfig, image_shape: tuple[int, int]):
@@ -127,19 +132,31 @@ def terms_fn(model, action_loss: str = "mse", kl_free_nats: float = 0.0):
         predicted = model.apply(params, images, train, rngs={"dropout": rng})
         return {"action": action_error(predicted, actions, action_loss)}
 
+    vector_head = not isinstance(model, CNNPolicy) and model.config.action_head == "vector"
+
     def vae_terms(params, images, actions, rng, train):
         k_z, k_drop = jax.random.split(rng)
         if train:
             out = model.apply(params, images, k_z, True, rngs={"dropout": k_drop})
         else:  # validation reads the mean latent, as the policy does
             out = model.apply(params, images, k_z, False)
-            image, action = model.apply(params, out["mean"], method=VAE.decode)
-            out = dict(out, image=image, action=action)
-        return {
+            image, _ = model.apply(params, out["mean"], method=VAE.decode)
+            head, action = model.apply(params, out["mean"], method=VAE.decode_action)
+            out = dict(out, image=image, action=action, action_head=head)
+        terms = {
             "kl": losses.free_bits_kl(out["mean"], out["log_var"], kl_free_nats),
             "image": jnp.mean(jnp.square(out["image"] - images), axis=(1, 2, 3)),
-            "action": action_error(out["action"], actions, action_loss),
         }
+        if vector_head:
+            # Trained on the squared distance to the target's unit vector (equal to the wrapped
+            # loss when the head's vector has unit length); "angle" is the wrapped loss of the
+            # decoded angle, comparable with an angle head's "action" (weight 0: logged only).
+            unit = jnp.stack([jnp.cos(actions), jnp.sin(actions)], axis=-1)
+            terms["action"] = jnp.sum(jnp.square(out["action_head"] - unit), axis=-1)
+            terms["angle"] = action_error(out["action"], actions, "wrapped")
+        else:
+            terms["action"] = action_error(out["action"], actions, action_loss)
+        return terms
 
     return cnn_terms if isinstance(model, CNNPolicy) else vae_terms
 

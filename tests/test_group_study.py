@@ -319,6 +319,41 @@ def test_the_wrapped_action_loss_is_periodic_and_matches_mse_near_zero():
         dataclasses.replace(CFG, action_loss="l1").validate()
 
 
+def test_the_vector_action_head_decodes_its_direction_and_trains_on_the_unit_vector():
+    cfg = group_study.StudyConfig(vae=VAEConfig(action_head="vector"), action_loss="wrapped")
+    model = group_study.build_model("vae1", cfg, (SIZE, SIZE))
+    params = group_study.init_params(model, (SIZE, SIZE), seed=0)
+    # A head that ignores z and points at 3 rad with length 1: the decoded action is 3, and
+    # for a target 0.2 rad away across the +-pi seam both terms are 2 (1 - cos(0.2)):
+    # the training term is the squared distance to the target's unit vector.
+    head = params["params"]["action_decoder"]
+    angle = 3.0
+    head = {
+        "kernel": jnp.zeros_like(head["kernel"]),
+        "bias": jnp.array([np.cos(angle), np.sin(angle)]),
+    }
+    params = {"params": dict(params["params"], action_decoder=head)}
+    images = jnp.zeros((2, SIZE, SIZE, 3))
+    np.testing.assert_allclose(
+        group_study.predict_actions(model, params, images, "wrapped"), angle, rtol=1e-6
+    )
+    targets = jnp.array([angle, angle + 0.2 - 2 * np.pi])
+    terms = group_study.terms_fn(model, "wrapped")(
+        params, images, targets, jax.random.PRNGKey(0), False
+    )
+    np.testing.assert_allclose(terms["action"], [0.0, 2 * (1 - np.cos(0.2))], atol=1e-6)
+    np.testing.assert_allclose(terms["angle"], terms["action"], atol=1e-6)
+    # Half the length: the angle's error is unchanged, the distance to the unit vector is not.
+    params["params"]["action_decoder"]["bias"] = head["bias"] / 2
+    terms = group_study.terms_fn(model, "wrapped")(
+        params, images, targets, jax.random.PRNGKey(0), False
+    )
+    np.testing.assert_allclose(terms["action"][0], 0.25, rtol=1e-5)
+    np.testing.assert_allclose(terms["angle"][0], 0.0, atol=1e-6)
+    with pytest.raises(ValueError, match="action_head"):
+        dataclasses.replace(cfg, action_loss="mse").validate()
+
+
 def test_validation_is_the_same_as_a_scan_and_as_a_loop(tiny_data):
     _, data = tiny_data
     model = group_study.build_model("vae1", CFG, (SIZE, SIZE))

@@ -41,6 +41,11 @@ class VAEConfig:
     # noise, which drowns the action head's signal while the mean is still uninformative; a
     # negative value starts nearly deterministic (the KL term then decides how much noise stays).
     log_var_bias_init: float = 0.0
+    # What the action decoder (Table 4: Dense 1 on z) outputs: "angle", the report's one number,
+    # or "vector", two numbers read as (cos, sin) of the action: a linear map of z then reaches
+    # every direction without a seam at +-pi, and the error of a sample says which way to move
+    # in both components (group_study trains it on the distance to the target's unit vector).
+    action_head: Literal["angle", "vector"] = "angle"
 
     def validate(self) -> None:
         self.conv.validate()
@@ -52,6 +57,7 @@ class VAEConfig:
         require(
             self.upsampling in ("transpose", "subpixel"), "model.upsampling: transpose|subpixel"
         )
+        require(self.action_head in ("angle", "vector"), "model.action_head: angle|vector")
 
 
 class Encoder(nn.Module):
@@ -114,19 +120,29 @@ class VAE(nn.Module):
     def setup(self):
         self.encoder = Encoder(self.config)
         self.image_decoder = ImageDecoder(self.config, self.image_shape)
-        self.action_decoder = nn.Dense(1)
+        self.action_decoder = nn.Dense(2 if self.config.action_head == "vector" else 1)
 
     def __call__(self, images: jax.Array, rng: jax.Array, train: bool = False) -> dict:
-        """Samples z by reparameterisation; returns mean, log_var, z, image, action [B]."""
+        """Samples z by reparameterisation; returns mean, log_var, z, image, action [B] and
+        action_head [B, 1 or 2] (the decoder's raw output, see VAEConfig.action_head)."""
         mean, log_var = self.encoder(images, train)
         z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(rng, mean.shape)
+        head, action = self.decode_action(z)
         return {
             "mean": mean,
             "log_var": log_var,
             "z": z,
             "image": self.image_decoder(z, train),
-            "action": self.action_decoder(z)[:, 0],
+            "action": action,
+            "action_head": head,
         }
+
+    def decode_action(self, z: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(raw head output [B, 1 or 2], action [B]) from z [B, Z]."""
+        head = self.action_decoder(z)
+        if self.config.action_head == "vector":
+            return head, jnp.arctan2(head[:, 1], head[:, 0])
+        return head, head[:, 0]
 
     def encode(self, images: jax.Array) -> jax.Array:
         """Mean of q(z | x) [B, Z] (what a policy reads: deterministic)."""
@@ -134,8 +150,8 @@ class VAE(nn.Module):
 
     def decode(self, z: jax.Array) -> tuple[jax.Array, jax.Array]:
         """(image [B, H, W, 3], action [B]) decoded from z [B, Z]."""
-        return self.image_decoder(z, False), self.action_decoder(z)[:, 0]
+        return self.image_decoder(z, False), self.decode_action(z)[1]
 
     def act(self, images: jax.Array) -> jax.Array:
         """Action [B] from the mean latent."""
-        return self.action_decoder(self.encode(images))[:, 0]
+        return self.decode_action(self.encode(images))[1]
