@@ -84,7 +84,12 @@ def _preset(name: str, **fields) -> TrainConfig:
 # of perfect, RESULTS.md), so the `quick` default pays for 64x64 (~9 s per VAE epoch on 2 cores).
 _SMOKE_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
 _QUICK_ENV = GroupConfig(image_size=64, conversation=ConversationConfig(saliency_grid=16))
-QUICK_VAE = VAEConfig(upsampling="subpixel", decoder_channels=32, deconv_features=(32, 16))
+# The action decoder outputs (cos, sin) of the action instead of the report's one angle: on the
+# same data it left chance 3-6 epochs sooner (3 seeds) and after 20 epochs its validation action
+# loss was 0.22-0.27 against 0.52-0.58 (RESULTS.md, session 29).
+QUICK_VAE = VAEConfig(
+    upsampling="subpixel", decoder_channels=32, deconv_features=(32, 16), action_head="vector"
+)
 # The group settings that learn (RESULTS.md): Adam 1e-3, a KL weight of 1e-4 (the report's 8
 # against a per-pixel image MSE collapses q(z|x) onto the prior, so z carries nothing) and the
 # periodic action loss (0.73 of perfect against MSE's 0.58 for the same CNN on CPU).
@@ -143,9 +148,10 @@ PRESETS = {
         data=group_data.GroupDataConfig(num_runs=50),
         # No L2 on the convolutions: with the report's 5e-4 the VAE sat at chance for its first
         # 14-22 epochs (4 runs), without it for 11-12 (3 seeds), ending at a validation action
-        # loss of 0.32-0.39 against 0.37-0.86 (RESULTS.md, session 18).
+        # loss of 0.32-0.39 against 0.37-0.86 (RESULTS.md, session 18). 20 epochs, not 30: with
+        # the vector action head 20 reach a lower loss than 30 did with the angle head.
         study=group_study.StudyConfig(
-            models=("vae1",), epochs=30, vae=QUICK_VAE, **_LEARNING_STUDY, l2=0.0
+            models=("vae1",), epochs=20, vae=QUICK_VAE, **_LEARNING_STUDY, l2=0.0
         ),
         # PPO at 3e-4: at 1e-3 it reached 0.26 of perfect even on the privileged state, 0.98 at
         # 3e-4; on the latent 0.61 against 0.54 (RESULTS.md, session 7). The gradient clipped at
