@@ -84,9 +84,9 @@ def _preset(name: str, **fields) -> TrainConfig:
 # of perfect, RESULTS.md), so the `quick` default pays for 64x64 (~9 s per VAE epoch on 2 cores).
 _SMOKE_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
 _QUICK_ENV = GroupConfig(image_size=64, conversation=ConversationConfig(saliency_grid=16))
-# The action decoder outputs (cos, sin) of the action instead of the report's one angle: on the
-# same data it left chance 3-6 epochs sooner (3 seeds) and after 20 epochs its validation action
-# loss was 0.22-0.27 against 0.52-0.58 (RESULTS.md, session 29).
+# The action decoder outputs (cos, sin) of the action instead of the report's one angle: it
+# left chance 3-6 epochs sooner (4 runs on two datasets) and ended at about half the angle
+# head's validation action loss (RESULTS.md, session 29).
 QUICK_VAE = VAEConfig(
     upsampling="subpixel", decoder_channels=32, deconv_features=(32, 16), action_head="vector"
 )
@@ -148,10 +148,11 @@ PRESETS = {
         data=group_data.GroupDataConfig(num_runs=50),
         # No L2 on the convolutions: with the report's 5e-4 the VAE sat at chance for its first
         # 14-22 epochs (4 runs), without it for 11-12 (3 seeds), ending at a validation action
-        # loss of 0.32-0.39 against 0.37-0.86 (RESULTS.md, session 18). 20 epochs, not 30: with
-        # the vector action head 20 reach a lower loss than 30 did with the angle head.
+        # loss of 0.32-0.39 against 0.37-0.86 (RESULTS.md, session 18). 30 epochs even with the
+        # vector action head: on a second dataset 20 of them scored 0.51 (PPO 0.37) of perfect
+        # against 0.69 (0.63) for 30, the angle head's 30 0.62 (0.61) (RESULTS.md, session 29).
         study=group_study.StudyConfig(
-            models=("vae1",), epochs=20, vae=QUICK_VAE, **_LEARNING_STUDY, l2=0.0
+            models=("vae1",), epochs=30, vae=QUICK_VAE, **_LEARNING_STUDY, l2=0.0
         ),
         # PPO at 3e-4: at 1e-3 it reached 0.26 of perfect even on the privileged state, 0.98 at
         # 3e-4; on the latent 0.61 against 0.54 (RESULTS.md, session 7). The gradient clipped at
