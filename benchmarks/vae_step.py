@@ -1,14 +1,15 @@
 """Time the group VAE's training step per decoder upsampling and per epoch form.
 
-  python benchmarks/vae_step.py [--sizes 32 64] [--batch 32] [--reps 10] [--quick-vae]
+  python benchmarks/vae_step.py [--sizes 32 64] [--batch 32] [--reps 10] [--slices 16 8]
+                                [--quick-vae]
 
 For the report's stride-2 transposed convolutions and for sub-pixel upsampling
 (VAEConfig.upsampling): one jitted gradient of the vae1 loss (compile time, then the median of
 `reps` calls), and the time per step of a `reps`-step epoch as pretrain.make_epoch builds it,
 as one jitted lax.scan and as a Python loop over a jitted step (the CPU default), both on the
-whole batch, and the loop with the gradient over slices of pretrain.CPU_MICRO_BATCH samples (the
-CPU default since session 17). --quick-vae: the `quick` preset's decoder widths instead of the
-report's.
+whole batch, and the loop with the gradient over slices of each of --slices samples
+(pretrain.cpu_micro_batch picks the CPU default per image size). --quick-vae: the `quick`
+preset's decoder widths instead of the report's.
 """
 
 from __future__ import annotations
@@ -94,6 +95,7 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[32, 64])
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--reps", type=int, default=10)
+    parser.add_argument("--slices", type=int, nargs="+", default=[16, 8])
     parser.add_argument("--quick-vae", action="store_true", help="the quick preset's widths")
     args = parser.parse_args()
     device = jax.devices()[0]
@@ -104,12 +106,15 @@ def main() -> None:
             compile_s, median = time_gradient(*common, args.reps, args.quick_vae)
             scanned = time_epoch(*common, args.reps, True, args.quick_vae, 0)
             looped = time_epoch(*common, args.reps, False, args.quick_vae, 0)
-            sliced = time_epoch(*common, args.reps, False, args.quick_vae, pretrain.CPU_MICRO_BATCH)
+            sliced = {
+                m: time_epoch(*common, args.reps, False, args.quick_vae, m) for m in args.slices
+            }
             print(
                 f"{size}x{size} {upsampling:9s} batch {args.batch}: {median * 1e3:7.1f} ms per "
                 f"gradient (compile {compile_s:.1f} s); per epoch step {scanned * 1e3:7.1f} ms "
-                f"as a scan, {looped * 1e3:7.1f} ms as a loop, {sliced * 1e3:7.1f} ms as a loop "
-                f"over slices of {pretrain.CPU_MICRO_BATCH}"
+                f"as a scan, {looped * 1e3:7.1f} ms as a loop; as a loop over slices of "
+                + ", ".join(f"{m}: {t * 1e3:.1f} ms" for m, t in sliced.items())
+                + f" (CPU default {pretrain.cpu_micro_batch(size * size)})"
             )
 
 

@@ -103,16 +103,27 @@ def make_loss(
 
 # XLA's CPU backend runs the backward pass of strided convolutions superlinearly in the batch:
 # the group VAE's gradient at batch 32 costs 3.4x that at 16 on 2 cores (RESULTS.md, session 17).
-# So on CPU a batch's gradient is the mean of the gradients of its slices of this many samples.
+# So on CPU a batch's gradient is the mean of the gradients of its slices. The best slice shrinks
+# as the images grow: 16 at 32x32 (8 costs 10% more), 8 at 64x64 (9-15% less than 16 for the
+# VAEs, 6% for the CNN; RESULTS.md, session 30).
 CPU_MICRO_BATCH = 16
+CPU_MICRO_BATCH_LARGE = 8  # images of more than 32x32 pixels
 
 
-def micro_batches(batch_size: int, micro_batch: int | None, mesh=None) -> int:
+def cpu_micro_batch(image_pixels: int) -> int:
+    """The CPU backend's slice size for images of image_pixels (height x width) pixels."""
+    return CPU_MICRO_BATCH if image_pixels <= 32 * 32 else CPU_MICRO_BATCH_LARGE
+
+
+def micro_batches(
+    batch_size: int, micro_batch: int | None, mesh=None, image_pixels: int = 32 * 32
+) -> int:
     """How many equal slices make_step cuts a batch into: batch_size / micro_batch when that
     divides evenly (and each slice still splits over the mesh's devices), else 1. micro_batch
-    None: CPU_MICRO_BATCH on the CPU backend, the whole batch on accelerators; 0: whole."""
+    None: cpu_micro_batch(image_pixels) on the CPU backend, the whole batch on accelerators;
+    0: whole."""
     if micro_batch is None:
-        micro_batch = CPU_MICRO_BATCH if jax.default_backend() == "cpu" else 0
+        micro_batch = cpu_micro_batch(image_pixels) if jax.default_backend() == "cpu" else 0
     devices = 1 if mesh is None else mesh.devices.size
     if micro_batch <= 0 or batch_size <= micro_batch or batch_size % micro_batch:
         return 1
@@ -137,7 +148,8 @@ def make_step(loss_fn, optimizer, mesh=None, augment=None, micro_batch: int | No
         if augment is not None:
             step_rng, aug_rng = jax.random.split(step_rng)
             batch_images, batch_targets = augment(batch_images, batch_targets, aug_rng)
-        slices = micro_batches(index.shape[0], micro_batch, mesh)
+        pixels = batch_images.shape[1] * batch_images.shape[2]
+        slices = micro_batches(index.shape[0], micro_batch, mesh, pixels)
         size, parts = index.shape[0] // slices, []
         for i in range(slices):
             part = (

@@ -192,6 +192,8 @@ def test_a_micro_batched_step_is_the_whole_batch_step(tiny_data):
         chex.assert_trees_all_close(metrics, whole_metrics, rtol=1e-5)
     # Slices that do not divide the batch, or are not smaller than it, leave it whole.
     assert [pretrain.micro_batches(b, 16) for b in (32, 24, 16, 8)] == [2, 1, 1, 1]
+    # On CPU the default slice shrinks from 16 to 8 samples above 32x32 pixels.
+    assert [pretrain.micro_batches(32, None, image_pixels=p) for p in (32 * 32, 64 * 64)] == [2, 4]
 
 
 def test_kl_warmup_ramps_the_weight_from_zero():
