@@ -131,9 +131,32 @@ def ppo_curve(progress: Path, path: Path, series: dict[str, str]) -> Path | None
     return path
 
 
-def vae_figures(checkpoint: Path, arrays: dict[str, np.ndarray], folder: Path, count: int = 8):
-    """Originals above reconstructions, and the latent traversal grid (each dimension from -1
-    to 1 in steps of 0.2, others 0, decoded image with its predicted action under it)."""
+def traversal_grid(
+    latents: np.ndarray, sds: float = 2.0, steps: int = 11
+) -> tuple[np.ndarray, np.ndarray]:
+    """(grid [D, steps, D], offsets [steps]): row d walks dimension d from -sds to +sds standard
+    deviations of `latents` [N, D] around their mean, every other dimension at its mean."""
+    mean, sd = latents.mean(0), latents.std(0)
+    offsets = np.linspace(-sds, sds, steps)
+    dims = latents.shape[-1]
+    grid = np.broadcast_to(mean, (dims, steps, dims)).copy()
+    for d in range(dims):
+        grid[d, :, d] = mean[d] + offsets * sd[d]
+    return grid.astype(np.float32), offsets
+
+
+def vae_figures(
+    checkpoint: Path,
+    arrays: dict[str, np.ndarray],
+    folder: Path,
+    count: int = 8,
+    traversal_samples: int = 256,
+):
+    """Originals above reconstructions, and the latent traversal grid: each dimension swept from
+    -2 to +2 standard deviations of the data's mean latents around their mean (of
+    `traversal_samples` images), the others at the mean, decoded image with its predicted action
+    under it. Centred on the data, not on z = 0: with the small KL weight that lets z carry the
+    scene, the data's latents sit far from the prior's centre, where the decoder draws nothing."""
     import jax.numpy as jnp
 
     from mvt_jax import group_study
@@ -141,7 +164,8 @@ def vae_figures(checkpoint: Path, arrays: dict[str, np.ndarray], folder: Path, c
 
     name, model, params, _ = group_study.load_checkpoint(checkpoint)
     folder.mkdir(parents=True, exist_ok=True)
-    picks = np.random.default_rng(1).choice(len(arrays["image"]), count, replace=False)
+    rng = np.random.default_rng(1)
+    picks = rng.choice(len(arrays["image"]), count, replace=False)
     originals = arrays["image"][picks].astype(np.float32) / 255.0
     z = model.apply(params, jnp.asarray(originals), method=VAE.encode)
     recon, _ = model.apply(params, z, method=VAE.decode)
@@ -158,11 +182,16 @@ def vae_figures(checkpoint: Path, arrays: dict[str, np.ndarray], folder: Path, c
     fig.savefig(recon_path, dpi=80)
     plt.close(fig)
 
-    values = np.round(np.arange(-1.0, 1.0001, 0.2), 1)
-    dims = z.shape[-1]
-    grid = np.zeros((dims, len(values), dims), np.float32)
-    for d in range(dims):
-        grid[d, :, d] = values
+    sample = rng.choice(len(arrays["image"]), min(traversal_samples, len(arrays["image"])), False)
+    latents = np.asarray(
+        model.apply(
+            params,
+            jnp.asarray(arrays["image"][np.sort(sample)].astype(np.float32) / 255.0),
+            method=VAE.encode,
+        )
+    )
+    grid, values = traversal_grid(latents)
+    dims = latents.shape[-1]
     images, actions = model.apply(params, jnp.asarray(grid.reshape(-1, dims)), method=VAE.decode)
     images = np.clip(np.asarray(images), 0, 1).reshape(dims, len(values), *images.shape[1:])
     actions = np.asarray(actions).reshape(dims, len(values))
@@ -176,10 +205,13 @@ def vae_figures(checkpoint: Path, arrays: dict[str, np.ndarray], folder: Path, c
             ax.set_yticks([])
             ax.set_xlabel(f"{actions[d, j]:+.2f}", fontsize=7, labelpad=1)
             if d == 0:
-                ax.set_title(f"{v:+.1f}", fontsize=8)
+                ax.set_title(f"{v:+.1f} sd", fontsize=8)
             if j == 0:
                 ax.set_ylabel(f"z{d}", fontsize=8)
-    fig.suptitle(f"{name}: latent traversal (decoded image, predicted action below)")
+    fig.suptitle(
+        f"{name}: latent traversal around the data's mean latent "
+        "(decoded image, predicted action below)"
+    )
     fig.tight_layout()
     traversal_path = folder / f"{name}_traversal.png"
     fig.savefig(traversal_path, dpi=80)

@@ -13,7 +13,7 @@ import numpy as np
 import optax
 import pytest
 
-from mvt_jax import evaluate, group_study, losses, pretrain
+from mvt_jax import evaluate, group_study, losses, pretrain, viz
 from mvt_jax.models.cnn import CNNPolicy, ConvConfig
 from mvt_jax.models.conv_vae import VAE, VAEConfig, depth_to_space
 
@@ -419,3 +419,15 @@ def test_the_log_variance_bias_starts_where_the_config_puts_it():
         group_study.build_model("vae1", group_study.StudyConfig(), (32, 32)), (32, 32), seed=0
     )
     np.testing.assert_array_equal(default["params"]["encoder"]["log_var"]["bias"], 0.0)
+
+
+def test_the_latent_traversal_walks_each_dimension_around_the_data_mean():
+    """Row d sweeps z_d over mean +- 2 sd of the latents; the other dimensions stay at the mean."""
+    latents = np.array([[0.0, 10.0], [2.0, 14.0]])  # mean (1, 12), sd (1, 2)
+    grid, offsets = viz.traversal_grid(latents, sds=2.0, steps=5)
+    np.testing.assert_allclose(offsets, [-2, -1, 0, 1, 2])
+    assert grid.shape == (2, 5, 2)
+    np.testing.assert_allclose(grid[0, :, 0], [-1, 0, 1, 2, 3])
+    np.testing.assert_allclose(grid[0, :, 1], 12)
+    np.testing.assert_allclose(grid[1, :, 1], [8, 10, 12, 14, 16])
+    np.testing.assert_allclose(grid[1, :, 0], 1)
