@@ -164,11 +164,13 @@ def vae_figures(
 
     name, model, params, _ = group_study.load_checkpoint(checkpoint)
     folder.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(1)
-    picks = rng.choice(len(arrays["image"]), count, replace=False)
-    originals = arrays["image"][picks].astype(np.float32) / 255.0
-    z = model.apply(params, jnp.asarray(originals), method=VAE.encode)
-    recon, _ = model.apply(params, z, method=VAE.decode)
+    # One encoder pass: the shown originals are the first `count` of the traversal's sample.
+    total = len(arrays["image"])
+    picks = np.random.default_rng(1).choice(total, max(count, min(traversal_samples, total)), False)
+    sample = arrays["image"][picks].astype(np.float32) / 255.0
+    latents = np.asarray(model.apply(params, jnp.asarray(sample), method=VAE.encode))
+    originals = sample[:count]
+    recon, _ = model.apply(params, jnp.asarray(latents[:count]), method=VAE.decode)
     fig, axes = plt.subplots(2, count, figsize=(1.6 * count, 3.4))
     for i in range(count):
         axes[0, i].imshow(originals[i])
@@ -182,14 +184,6 @@ def vae_figures(
     fig.savefig(recon_path, dpi=80)
     plt.close(fig)
 
-    sample = rng.choice(len(arrays["image"]), min(traversal_samples, len(arrays["image"])), False)
-    latents = np.asarray(
-        model.apply(
-            params,
-            jnp.asarray(arrays["image"][np.sort(sample)].astype(np.float32) / 255.0),
-            method=VAE.encode,
-        )
-    )
     grid, values = traversal_grid(latents)
     dims = latents.shape[-1]
     images, actions = model.apply(params, jnp.asarray(grid.reshape(-1, dims)), method=VAE.decode)
