@@ -138,11 +138,8 @@ def terms_fn(model, action_loss: str = "mse", kl_free_nats: float = 0.0):
         k_z, k_drop = jax.random.split(rng)
         if train:
             out = model.apply(params, images, k_z, True, rngs={"dropout": k_drop})
-        else:  # validation reads the mean latent, as the policy does
-            out = model.apply(params, images, k_z, False)
-            image, _ = model.apply(params, out["mean"], method=VAE.decode)
-            head, action = model.apply(params, out["mean"], method=VAE.decode_action)
-            out = dict(out, image=image, action=action, action_head=head)
+        else:  # validation decodes the mean latent, as the policy reads it
+            out = model.apply(params, images, k_z, False, sample=False)
         terms = {
             "kl": losses.free_bits_kl(out["mean"], out["log_var"], kl_free_nats),
             "image": jnp.mean(jnp.square(out["image"] - images), axis=(1, 2, 3)),

@@ -356,6 +356,27 @@ def test_the_vector_action_head_decodes_its_direction_and_trains_on_the_unit_vec
         dataclasses.replace(cfg, action_loss="mse").validate()
 
 
+def test_vae_validation_terms_decode_the_mean_latent(tiny_data):
+    """Validation scores what the policy reads (the mean of q(z|x)), whatever the rng."""
+    _, data = tiny_data
+    model = group_study.build_model("vae1", CFG, (SIZE, SIZE))
+    params = group_study.init_params(model, (SIZE, SIZE), 0)
+    images, targets = jnp.asarray(data["images"][:4]), jnp.asarray(data["targets"][:4])
+    terms_of = group_study.terms_fn(model)
+    terms = terms_of(params, images, targets, jax.random.PRNGKey(0), False)
+    again = terms_of(params, images, targets, jax.random.PRNGKey(1), False)
+    for key in terms:
+        np.testing.assert_array_equal(terms[key], again[key])
+    mean = model.apply(params, images, method=VAE.encode)
+    decoded, action = model.apply(params, mean, method=VAE.decode)
+    np.testing.assert_allclose(
+        terms["image"], jnp.mean(jnp.square(decoded - images), axis=(1, 2, 3)), rtol=1e-5
+    )
+    np.testing.assert_allclose(terms["action"], jnp.square(action - targets), rtol=1e-5)
+    sampled = terms_of(params, images, targets, jax.random.PRNGKey(0), True)
+    assert not np.allclose(sampled["image"], terms["image"])
+
+
 def test_validation_is_the_same_as_a_scan_and_as_a_loop(tiny_data):
     _, data = tiny_data
     model = group_study.build_model("vae1", CFG, (SIZE, SIZE))

@@ -122,11 +122,16 @@ class VAE(nn.Module):
         self.image_decoder = ImageDecoder(self.config, self.image_shape)
         self.action_decoder = nn.Dense(2 if self.config.action_head == "vector" else 1)
 
-    def __call__(self, images: jax.Array, rng: jax.Array, train: bool = False) -> dict:
-        """Samples z by reparameterisation; returns mean, log_var, z, image, action [B] and
-        action_head [B, 1 or 2] (the decoder's raw output, see VAEConfig.action_head)."""
+    def __call__(
+        self, images: jax.Array, rng: jax.Array, train: bool = False, sample: bool = True
+    ) -> dict:
+        """Samples z by reparameterisation (sample=False: z is the mean, as a policy reads it);
+        returns mean, log_var, z, image, action [B] and action_head [B, 1 or 2] (the decoder's
+        raw output, see VAEConfig.action_head)."""
         mean, log_var = self.encoder(images, train)
-        z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(rng, mean.shape)
+        z = mean
+        if sample:
+            z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(rng, mean.shape)
         head, action = self.decode_action(z)
         return {
             "mean": mean,
