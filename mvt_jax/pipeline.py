@@ -137,8 +137,8 @@ PRESETS = {
         ),
         eval=evaluate.EvalConfig(runs=3, steps=50),
     ),
-    # The CPU default (meant for 10 minutes on 2 cores: 8 min 28 s in session 18, 15 min 20 s in
-    # session 29, 11 min 5 s in session 30 on the same drifting machine): the joint VAE
+    # The CPU default (meant for 10 minutes on 2 cores: 6 min 41 s to 7 min 26 s on an AMD EPYC
+    # in session 31, 8 min 28 s to 15 min 20 s on a drifting Xeon in sessions 18-30): the joint VAE
     # (procedure 1), then PPO on its latent. Sub-pixel upsampling trains the VAE ~2x faster than
     # transposed convolutions on a CPU, and a decoder of half the report's widths ~1.7x faster
     # again (RESULTS.md, sessions 6, 7, 17 and 18).
