@@ -2,7 +2,10 @@
 
 Examples:
   python train.py                                  # the `quick` preset, group task
-  python train.py --preset cpu-smoke               # everything in seconds
+  python train.py --preset cpu-smoke               # the whole pipeline in about a minute
+  python train.py --preset gpu                     # the group task at GPU scale
+  python train.py --config.task=peg --preset gpu   # peg insertion with vision and touch
+  python train.py --config.run_dir=runs/my-run     # reopen it to resume or reuse its stages
   python train.py --config.env.num_people=6 --config.data.num_runs=200
   python train.py --stop-after collect              # then, sharing one run folder:
   python train.py --models vae1,cnn & python train.py --models vae2 & ...; python train.py
