@@ -3,9 +3,13 @@ checkpoints, figures and report.md, for every task."""
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import datetime
+import itertools
 import json
+import math
+import os
 import secrets
 import time
 from pathlib import Path
@@ -51,7 +55,22 @@ def open_run(cfg) -> Path:
     return folder
 
 
+# One TensorBoard writer per run folder, open for the process. tensorboardX queues events for a
+# writer thread, and its flush() does not wait for that queue: the thread writes to disk every
+# TENSORBOARD_FLUSH_S (its default, 120 s, held a record back from disk for minutes), and every
+# writer is closed at exit, which drains the queue rather than leave it to a daemon thread.
 _TENSORBOARD: dict[Path, SummaryWriter] = {}
+TENSORBOARD_FLUSH_S = 5
+_WRITER_IDS = itertools.count()
+
+
+def close_tensorboard() -> None:
+    """Writes every queued event to disk and closes the writers (a later record opens anew)."""
+    while _TENSORBOARD:
+        _TENSORBOARD.popitem()[1].close()
+
+
+atexit.register(close_tensorboard)
 
 
 def log_metrics(folder: Path, record: dict) -> None:
@@ -61,15 +80,25 @@ def log_metrics(folder: Path, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
     writer = _TENSORBOARD.get(folder)
     if writer is None:
-        writer = _TENSORBOARD[folder] = SummaryWriter(str(folder / "tb"))
+        # tensorboardX names the file by the second and host only, and creates the folder
+        # without exist_ok: processes sharing a run folder (train.py --models ...) starting
+        # together would overwrite one file or crash, so the folder is made here and the file
+        # named by process too.
+        (folder / "tb").mkdir(parents=True, exist_ok=True)
+        suffix = f".{os.getpid()}.{next(_WRITER_IDS)}"
+        writer = _TENSORBOARD[folder] = SummaryWriter(
+            str(folder / "tb"), flush_secs=TENSORBOARD_FLUSH_S, filename_suffix=suffix
+        )
     prefix = record.get("model") or record.get("policy") or record.get("stage", "run")
     if "phase" in record:
         prefix = f"{prefix}/{record['phase']}"
     step = int(record.get("step", record.get("epoch", 0)))
     for key, value in record.items():
-        if isinstance(value, int | float) and key not in ("step", "epoch", "phase_index"):
+        # A NaN (e.g. contact AUROC on a split without contact) stays in metrics.jsonl only:
+        # TensorBoard would warn on every write and draw nothing for it anyway.
+        numeric = isinstance(value, int | float) and math.isfinite(value)
+        if numeric and key not in ("step", "epoch", "phase_index"):
             writer.add_scalar(f"{prefix}/{key}", value, step)
-    writer.flush()
 
 
 def train_ppo(folder: Path, name: str, env, cfg, out: Path, seed: int) -> Path:

@@ -1,14 +1,17 @@
-"""Reopening a run folder: the same config resumes, a different one is refused."""
+"""Run folders: reopening (the same config resumes, a different one is refused) and the metrics
+log (metrics.jsonl and TensorBoard)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import struct
 
 import pytest
 
 from mvt_jax import pipeline
-from mvt_jax.run_folder import open_run
+from mvt_jax.run_folder import close_tensorboard, log_metrics, open_run
 
 
 def test_a_folder_from_before_a_new_config_field_reopens_but_other_settings_do_not(tmp_path):
@@ -46,3 +49,35 @@ def test_a_peg_folder_reopens_with_more_representations_but_not_fewer(tmp_path):
     open_run(group)
     with pytest.raises(ValueError, match="same settings or choose"):
         open_run(dataclasses.replace(group, seed=3))
+
+
+def _tensorboard_scalars(folder) -> dict[str, list[tuple[int, float]]]:
+    """tag -> [(step, value)] read from the folder's event files (TFRecord framing: length,
+    its CRC, the Event proto, its CRC)."""
+    from tensorboardX.proto import event_pb2
+
+    scalars: dict[str, list[tuple[int, float]]] = {}
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data = path.read_bytes()
+        offset = 0
+        while offset < len(data):
+            (length,) = struct.unpack("<Q", data[offset : offset + 8])
+            event = event_pb2.Event.FromString(data[offset + 12 : offset + 12 + length])
+            offset += 12 + length + 4
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, []).append((event.step, value.simple_value))
+    return scalars
+
+
+def test_metrics_go_to_the_jsonl_and_finite_numbers_to_tensorboard(tmp_path):
+    log_metrics(tmp_path, {"model": "vae1", "epoch": 3, "loss": 0.5, "auroc": math.nan})
+    log_metrics(tmp_path, {"stage": "ppo", "policy": "latent", "step": 40, "reward": 7.0})
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert records[0]["loss"] == 0.5 and math.isnan(records[0]["auroc"])
+    assert records[1] == {"stage": "ppo", "policy": "latent", "step": 40, "reward": 7.0}
+    close_tensorboard()  # what the process does at exit: every queued event reaches the file
+    scalars = _tensorboard_scalars(tmp_path / "tb")
+    assert scalars == {"vae1/loss": [(3, 0.5)], "latent/reward": [(40, 7.0)]}
+    log_metrics(tmp_path, {"model": "vae1", "epoch": 4, "loss": 0.25})  # a new writer, a new file
+    close_tensorboard()
+    assert _tensorboard_scalars(tmp_path / "tb")["vae1/loss"] == [(3, 0.5), (4, 0.25)]
