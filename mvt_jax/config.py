@@ -9,6 +9,7 @@ them; it knows nothing about any stage.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import types
 import typing
@@ -103,13 +104,42 @@ def override(cfg: C, key: str, text: str) -> C:
     return dataclasses.replace(cfg, **{head: _parse_value(text, kind, key)})
 
 
+def unknown_field_message(cfg: Any, key: str) -> str | None:
+    """None if `key` names a field or group of cfg (or a leaf's would-be sub-field, which
+    override() refuses on its own), else an error naming the likeliest fields meant: those
+    ending in the same name (`peg_shape` -> `env.peg_shape`), then close spellings, else the
+    fields of the group it names, else all."""
+    names = field_names(cfg)
+    parts = key.split(".")
+    if any(".".join(parts[:i]) in names for i in range(1, len(parts) + 1)):
+        return None
+    if any(name.startswith(key + ".") for name in names):
+        return None
+    leaf = parts[-1]
+    likely = [n for n in names if n.split(".")[-1] == leaf]
+    likely += [
+        n for n in difflib.get_close_matches(key, names, n=3, cutoff=0.75) if n not in likely
+    ]
+    if likely:
+        return f"unknown config field {key!r}; did you mean {' or '.join(likely)}?"
+    group = ".".join(parts[:-1])
+    in_group = [n for n in names if n.startswith(group + ".")] if group else []
+    listed = in_group or names
+    where = f"fields of {group!r}" if in_group else "valid fields"
+    return f"unknown config field {key!r}; {where}: {', '.join(listed)}"
+
+
 def apply_overrides(cfg: C, overrides: Iterable[str]) -> C:
     """Applies 'a.b.c=value' strings in order (later ones win)."""
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep:
             raise ValueError(f"override {item!r} is not of the form key=value")
-        cfg = override(cfg, key.strip(), text)
+        key = key.strip()
+        message = unknown_field_message(cfg, key)
+        if message:
+            raise ValueError(message)
+        cfg = override(cfg, key, text)
     return cfg
 
 

@@ -32,7 +32,10 @@ def test_overrides_parse_each_field_type():
 @pytest.mark.parametrize(
     "override, match",
     [
-        ("env.num_peple=3", "unknown config field 'num_peple'"),
+        ("env.num_peple=3", "unknown config field 'env.num_peple'; did you mean env.num_people"),
+        ("num_people=3", "did you mean env.num_people"),  # the group left out
+        ("env.xyz=3", "fields of 'env': env.num_people, env.ospace_radius"),
+        ("xyz=3", "valid fields: task, preset"),
         ("env.num_people=three", "expected an integer"),
         ("env=3", "is a group"),
         ("env.num_people", "key=value"),
