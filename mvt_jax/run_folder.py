@@ -57,7 +57,7 @@ def open_run(cfg) -> Path:
 
 # One TensorBoard writer per run folder, open for the process. tensorboardX queues events for a
 # writer thread, and its flush() does not wait for that queue: the thread writes to disk every
-# TENSORBOARD_FLUSH_S (its default, 120 s, held a record back from disk for minutes), and every
+# TENSORBOARD_FLUSH_S (its default, 120 s, can keep a record off the disk for 2 minutes), and every
 # writer is closed at exit, which drains the queue rather than leave it to a daemon thread.
 _TENSORBOARD: dict[Path, SummaryWriter] = {}
 TENSORBOARD_FLUSH_S = 5
