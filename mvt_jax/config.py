@@ -86,29 +86,32 @@ def field_names(cfg: Any, prefix: str = "") -> list[str]:
 
 
 def override(cfg: C, key: str, text: str) -> C:
-    """Returns cfg with the dotted field `key` set to `text` parsed as that field's type."""
-    head, _, rest = key.partition(".")
-    valid = {f.name for f in dataclasses.fields(cfg)}
-    if head not in valid:
-        raise ValueError(
-            f"unknown config field {key!r}; valid fields: {', '.join(field_names(cfg))}"
-        )
+    """Returns cfg with the dotted field `key` set to `text` parsed as that field's type; an
+    unknown key is refused with the fields it most likely meant."""
+    message = _unknown_field_message(cfg, key)
+    if message:
+        raise ValueError(message)
+    return _set_field(cfg, key, text)
+
+
+def _set_field(cfg: C, key: str, text: str) -> C:
+    head, _, rest = key.partition(".")  # head is a field of cfg: override() checked the key
     current = getattr(cfg, head)
     if rest:
         if not dataclasses.is_dataclass(current):
             raise ValueError(f"config field {head!r} has no sub-field {rest!r}")
-        return dataclasses.replace(cfg, **{head: override(current, rest, text)})
+        return dataclasses.replace(cfg, **{head: _set_field(current, rest, text)})
     if dataclasses.is_dataclass(current):
         raise ValueError(f"config field {key!r} is a group; set one of its fields instead")
     kind = _field_types(type(cfg))[head]
     return dataclasses.replace(cfg, **{head: _parse_value(text, kind, key)})
 
 
-def unknown_field_message(cfg: Any, key: str) -> str | None:
+def _unknown_field_message(cfg: Any, key: str) -> str | None:
     """None if `key` names a field or group of cfg (or a leaf's would-be sub-field, which
-    override() refuses on its own), else an error naming the likeliest fields meant: those
-    ending in the same name (`peg_shape` -> `env.peg_shape`), then close spellings, else the
-    fields of the group it names, else all."""
+    _set_field refuses), else an error naming the likeliest fields meant: those ending in the
+    same name (`peg_shape` -> `env.peg_shape`), then close spellings, else the fields of the
+    group it names, else all."""
     names = field_names(cfg)
     parts = key.split(".")
     if any(".".join(parts[:i]) in names for i in range(1, len(parts) + 1)):
@@ -135,11 +138,7 @@ def apply_overrides(cfg: C, overrides: Iterable[str]) -> C:
         key, sep, text = item.partition("=")
         if not sep:
             raise ValueError(f"override {item!r} is not of the form key=value")
-        key = key.strip()
-        message = unknown_field_message(cfg, key)
-        if message:
-            raise ValueError(message)
-        cfg = override(cfg, key, text)
+        cfg = override(cfg, key.strip(), text)
     return cfg
 
 
