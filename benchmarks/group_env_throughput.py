@@ -1,14 +1,18 @@
-"""Group-orientation environment throughput: env steps/s including 64x64 rendering.
+"""Group-orientation environment throughput: env steps/s, physics only, with 64x64 rendering,
+and with the frozen encoder.
 
   python benchmarks/group_env_throughput.py                          # GPU sizes
   python benchmarks/group_env_throughput.py --worlds 16 64 --steps 10  # CPU-sized check
 
-For each number of worlds, one jitted program runs `--steps` env steps (random commands,
-physics through mjx.step, conversation, rendering) in a lax.scan over vmapped worlds. Compile
-time (lower + compile) and run time are reported apart; the run time is the median of `--reps`
-calls, each ended by block_until_ready. The renderer alone (vmapped over the same worlds) is
-timed the same way (a scan of `--steps` frames), so the cost of drawing is visible next to the
-whole step.
+For each number of worlds, one jitted program runs `--steps` steps (random commands) in a
+lax.scan over vmapped worlds, for three things: MuJoCo's physics alone (`mjx.step`), the env step
+(physics, conversation, rendering: what data collection steps) and the env as latent PPO steps it
+(the env step, then the frozen encoder of the `gpu` preset's VAE on the image; fresh parameters,
+the same compute as trained ones; `--no-encoder` skips it). What each step produces is summed
+inside the scan, so nothing can be skipped. Compile time (lower + compile) and run time are
+reported apart; the run time is the median of `--reps` calls, each ended by block_until_ready.
+The renderer alone (vmapped over the same worlds) is timed the same way (a scan of `--steps`
+frames), so the cost of drawing is visible next to the whole step.
 """
 
 from __future__ import annotations
@@ -20,31 +24,76 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+from mujoco import mjx
 from timing import Results, compile_timed, header, peak_memory_bytes, timed
 
 from envs.group_orientation import GroupConfig, GroupOrientation
+from mvt_jax import group_study, pipeline
+from mvt_jax.policy.observation import PolicyObservation, vae_encoder
 
 
-def measure(env: GroupOrientation, worlds: int, steps: int, reps: int) -> dict:
-    cfg = env.config
-    keys = jax.random.split(jax.random.PRNGKey(0), worlds)
-    state = jax.jit(jax.vmap(env.reset))(keys)
+def scan_rate(step, observe, state, worlds: int, max_speed: float, steps: int, reps: int):
+    """(compile s, run s) of `steps` calls of step(state, commands [worlds, 1]) in one jitted
+    lax.scan, observe(state) -> scalar summed each step."""
 
     def rollout(state, key):
-        # Every step's image is summed, as a policy would read it, so no frame can be skipped.
         def body(carry, key):
             state, total = carry
-            action = jax.random.uniform(
-                key, (worlds, 1), minval=-cfg.max_angular_speed, maxval=cfg.max_angular_speed
-            )
-            state = jax.vmap(env.step)(state, action)
-            return (state, total + jnp.sum(state.obs["pixels/rgb"])), None
+            action = jax.random.uniform(key, (worlds, 1), minval=-max_speed, maxval=max_speed)
+            state = step(state, action)
+            return (state, total + observe(state)), None
 
         carry = (state, jnp.zeros(()))
         return jax.lax.scan(body, carry, jax.random.split(key, steps))[0]
 
     compiled, compile_s = compile_timed(rollout, state, jax.random.PRNGKey(1))
-    run_s = timed(compiled, state, jax.random.PRNGKey(1), reps=reps)
+    return compile_s, timed(compiled, state, jax.random.PRNGKey(1), reps=reps)
+
+
+def latent_env(env: GroupOrientation, seed: int = 0) -> PolicyObservation:
+    """The env as latent PPO steps it: obs['state'] = the mean of q(z | image) of the `gpu`
+    preset's VAE (fresh parameters)."""
+    shape = (env.config.image_size, env.config.image_size)
+    model = group_study.build_model("vae1", pipeline.PRESETS["gpu"]().study, shape)
+    encode = vae_encoder(model, group_study.init_params(model, shape, seed))
+    return PolicyObservation(env, "latent", encode)
+
+
+def measure(env: GroupOrientation, worlds: int, steps: int, reps: int, encoder: bool) -> dict:
+    cfg = env.config
+    keys = jax.random.split(jax.random.PRNGKey(0), worlds)
+    state = jax.jit(jax.vmap(env.reset))(keys)
+    rate = dict(worlds=worlds, max_speed=cfg.max_angular_speed, steps=steps, reps=reps)
+
+    # Physics alone: the env's command as a velocity actuator's control, mjx.step, nothing else.
+    def physics(data, action):
+        return mjx.step(env.mjx_model, data.replace(ctrl=action / cfg.control_dt))
+
+    physics_compile_s, physics_s = scan_rate(
+        jax.vmap(physics), lambda d: jnp.sum(d.qpos), state.pipeline_state.data, **rate
+    )
+    # Every step's image is summed, as a policy would read it, so no frame can be skipped.
+    compile_s, run_s = scan_rate(
+        jax.vmap(env.step), lambda s: jnp.sum(s.obs["pixels/rgb"]), state, **rate
+    )
+    row = {
+        "worlds": worlds,
+        "steps": steps,
+        "physics_compile_s": physics_compile_s,
+        "physics_steps_per_s": worlds * steps / physics_s,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "env_steps_per_s": worlds * steps / run_s,
+    }
+    if encoder:
+        wrapped = latent_env(env)
+        latent_state = jax.jit(jax.vmap(wrapped.reset))(keys)
+        latent_compile_s, latent_s = scan_rate(
+            jax.vmap(wrapped.step), lambda s: jnp.sum(s.obs["state"]), latent_state, **rate
+        )
+        row.update(
+            latent_compile_s=latent_compile_s, latent_env_steps_per_s=worlds * steps / latent_s
+        )
 
     # The renderer alone, amortised over the same number of frames: each frame turns every robot
     # a little so that nothing is loop-invariant; the sum over all pixels keeps every pixel live.
@@ -59,16 +108,12 @@ def measure(env: GroupOrientation, worlds: int, steps: int, reps: int) -> dict:
 
     render, render_compile_s = compile_timed(render_loop, world)
     render_s = timed(render, world, reps=reps)
-    return {
-        "worlds": worlds,
-        "steps": steps,
-        "compile_s": compile_s,
-        "run_s": run_s,
-        "env_steps_per_s": worlds * steps / run_s,
-        "render_compile_s": render_compile_s,
-        "render_images_per_s": worlds * steps / render_s,
-        "peak_memory_bytes": peak_memory_bytes(),
-    }
+    row.update(
+        render_compile_s=render_compile_s,
+        render_images_per_s=worlds * steps / render_s,
+        peak_memory_bytes=peak_memory_bytes(),
+    )
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,6 +123,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--num-people", type=int, default=4)
+    parser.add_argument(
+        "--no-encoder",
+        dest="encoder",
+        action="store_false",
+        help="skip the env + frozen encoder rows (what latent PPO steps)",
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
 
@@ -86,13 +137,16 @@ def main(argv: list[str] | None = None) -> int:
     head = header("group_env_throughput", image_size=args.image_size, num_people=args.num_people)
     results = Results(args.json, head)
     for worlds in args.worlds:
-        row = measure(env, worlds, args.steps, args.reps)
+        row = measure(env, worlds, args.steps, args.reps, args.encoder)
         results.add(row)
+        latent = row.get("latent_env_steps_per_s")
         print(
-            f"worlds {worlds:>6}: {row['env_steps_per_s']:>12,.0f} env steps/s "
+            f"worlds {worlds:>6}: physics {row['physics_steps_per_s']:>12,.0f} steps/s"
+            f" | env {row['env_steps_per_s']:>12,.0f} env steps/s "
             f"(run {row['run_s'] * 1e3:.1f} ms / {args.steps} steps, "
             f"compile {row['compile_s']:.1f} s)"
-            f" | render alone {row['render_images_per_s']:>12,.0f} images/s",
+            + (f" | + encoder {latent:>12,.0f}" if latent else "")
+            + f" | render alone {row['render_images_per_s']:>12,.0f} images/s",
             flush=True,
         )
     return 0

@@ -6,9 +6,11 @@
 
 For each peg shape and number of worlds, one jitted program runs `--steps` control steps (random
 actions; 25 physics steps each, F/T ring buffer, contact flag) in a lax.scan over vmapped worlds:
-once with images off (physics only) and once with `--image-size` RGB-D observations from the ray
-caster (plus the flow label the env computes with them). A sum over every observation keeps them
-live. Compile time (lower + compile) and run time (median of `--reps` calls) are reported apart.
+once with images off (physics only), once with `--image-size` RGB-D observations from the ray
+caster (plus the flow label the env computes with them), and once as latent PPO steps it: the
+images, then the frozen multimodal encoder (z + proprio; `--no-encoder` skips it). A sum over
+every observation keeps them live. Compile time (lower + compile) and run time (median of
+`--reps` calls) are reported apart.
 
 Peers in the same run, on the same MJCF: C MuJoCo through `mujoco.rollout` on every CPU core
 (open-loop random controls, physics only; hovering without contact, and pressing the peg on a
@@ -47,6 +49,10 @@ from timing import (
 )
 
 from envs.peg_insertion import PegConfig, PegInsertion
+from mvt_jax import peg_pipeline
+from mvt_jax import peg_representation as rep
+from mvt_jax.models.multimodal import MultimodalModel
+from mvt_jax.policy.observation import PolicyObservation
 
 
 def random_action_steps(
@@ -79,13 +85,28 @@ def random_action_steps(
     }
 
 
-def mjx_control_steps(env: PegInsertion, worlds: int, steps: int, reps: int) -> dict:
-    """Ours: every observation (images, F/T, proprio) kept live."""
+def mjx_control_steps(env, worlds: int, steps: int, reps: int) -> dict:
+    """Ours: every observation (images, F/T, proprio; or the latent policy's z) kept live."""
 
     def observed(state):
         return sum(jnp.sum(v) for v in state.obs.values())
 
     return random_action_steps(env, 4, env.config.substeps, worlds, steps, reps, observed)
+
+
+def latent_env(image_env: PegInsertion, seed: int = 0) -> PolicyObservation:
+    """The env as the latent PPO policy steps it: images rendered, then the frozen encoder of the
+    `gpu` preset's representation (fresh parameters: the same compute as trained ones) on RGB,
+    depth, F/T and proprio, obs['state'] = z + proprio. No flow labels (policies read none)."""
+    cfg = peg_pipeline.PRESETS["gpu"]()
+    name = cfg.representations[0]
+    model_cfg = peg_pipeline.representation_config(cfg, name).model
+    model_cfg = dataclasses.replace(model_cfg, image_size=image_env.config.image_size)
+    model_cfg.validate()  # the representation takes 64 or 128 px: say so, not a shape error
+    model = MultimodalModel(model_cfg)
+    encode = peg_pipeline.representation_encoder(model, rep.init_params(model, seed))
+    env = PegInsertion(dataclasses.replace(image_env.config, flow_labels=False))
+    return PolicyObservation(env, "latent", encode, extra_keys=("proprio",))
 
 
 def playground_env(name: str):
@@ -191,6 +212,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--physics-only", action="store_true", help="skip the rows with images (fewer compiles)"
     )
+    parser.add_argument(
+        "--no-encoder",
+        dest="encoder",
+        action="store_false",
+        help="skip the rows with the frozen encoder after the images (what latent PPO steps)",
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
 
@@ -222,12 +249,18 @@ def main(argv: list[str] | None = None) -> int:
                 **opengl_rgbd(physics_env, args.image_size, args.opengl_frames),
             }
             print(json.dumps({**setting, **peers}), flush=True)
+            kinds = [(False, False, physics_env)]
+            if not args.physics_only:
+                kinds.append((True, False, image_env))
+            if args.encoder and not args.physics_only:
+                try:
+                    kinds.append((True, True, latent_env(image_env)))
+                except ValueError as exc:  # an image size the encoder does not take
+                    row = {**setting, "images": True, "encoder": True, "error": str(exc)}
+                    results.add(row)
             for worlds in args.worlds:
-                kinds = ((False, physics_env),) + (
-                    () if args.physics_only else ((True, image_env),)
-                )
-                for images, env in kinds:
-                    row = {**setting, "worlds": worlds, "images": images}
+                for images, encoder, env in kinds:
+                    row = {**setting, "worlds": worlds, "images": images, "encoder": encoder}
                     row.update(mjx_control_steps(env, worlds, args.steps, args.reps))
                     row.update(peers, peak_memory_bytes=peak_memory_bytes())
                     results.add(row)

@@ -368,9 +368,14 @@ def representation_panels(history: list[dict]) -> dict[str, list[str]]:
 
 
 def frozen_encoder(checkpoint: Path):
-    """(encode(obs) -> z, latent size): the posterior mean of a saved representation for one
-    world's raw peg observation, RGB quantised as the dataset stores it, params constant."""
+    """(encode(obs) -> z, latent size) of a saved representation (see representation_encoder)."""
     model, params, _ = rep.load_representation(checkpoint)
+    return representation_encoder(model, params), model.config.latent_dim
+
+
+def representation_encoder(model: rep.MultimodalModel, params):
+    """encode(obs) -> z: the posterior mean of q(z | one world's raw peg observation), RGB
+    quantised as the dataset stores it, params constant."""
     params = jax.lax.stop_gradient(params)
 
     def encode(obs):
@@ -383,7 +388,7 @@ def frozen_encoder(checkpoint: Path):
         mean = model.apply({"params": params}, batch, None, method=type(model).encode)[1]
         return mean[0]
 
-    return encode, model.config.latent_dim
+    return encode
 
 
 def policy_name(kind: str, representation: str | None = None) -> str:

@@ -372,18 +372,23 @@ def load_representation(folder: str | Path):
     meta = json.loads((folder / "model.json").read_text())
     cfg = config_lib.from_dict(RepresentationConfig, meta["representation"])
     model = MultimodalModel(cfg.model)
-    size = cfg.model.image_size
+    params = restore_params(folder / "params", lambda: init_params(model, 0))
+    return model, params, meta
+
+
+def init_params(model: MultimodalModel, seed: int):
+    """Freshly initialised parameters of `model` (the structure a checkpoint restores into; an
+    untrained encoder costs what a trained one does, for throughput figures)."""
+    cfg = model.config
+    size = cfg.image_size
     sample = {
         "rgb": jnp.zeros((1, size, size, 3)),
         "depth": jnp.zeros((1, size, size, 1)),
-        "ft": jnp.zeros((1, cfg.model.ft_window, 6)),
+        "ft": jnp.zeros((1, cfg.ft_window, 6)),
         "proprio": jnp.zeros((1, 8)),
-        "action": jnp.zeros((1, cfg.model.action_dim)),
+        "action": jnp.zeros((1, cfg.action_dim)),
     }
-    params = restore_params(
-        folder / "params", lambda: model.init(jax.random.PRNGKey(0), sample)["params"]
-    )
-    return model, params, meta
+    return model.init(jax.random.PRNGKey(seed), sample)["params"]
 
 
 @dataclasses.dataclass(frozen=True)

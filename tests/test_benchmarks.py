@@ -31,6 +31,18 @@ def test_render_throughput_runs(tmp_path):
     assert result["visible_geoms"] == 16
 
 
+def test_group_env_throughput_runs_physics_env_and_encoder(tmp_path):
+    result = _run(
+        "group_env_throughput.py",
+        *("--worlds", "2", "--steps", "2", "--reps", "1", "--image-size", "32"),
+        tmp_path=tmp_path,
+    )
+    (row,) = result["rows"]
+    for key in ("physics_steps", "env_steps", "latent_env_steps", "render_images"):
+        assert row[f"{key}_per_s"] > 0, key
+    assert row["compile_s"] > 0 and row["latent_compile_s"] > 0
+
+
 def test_peg_env_throughput_runs(tmp_path):
     result = _run(
         "peg_env_throughput.py",
@@ -40,7 +52,10 @@ def test_peg_env_throughput_runs(tmp_path):
         tmp_path=tmp_path,
     )
     ours = [row for row in result["rows"] if "shape" in row]
-    assert [row["images"] for row in ours] == [False, True]
+    # The encoder's row says why it cannot run at 16 px (test_the_peg_latent_rows_... runs it).
+    skipped, *ours = ours
+    assert skipped["encoder"] and "64 or 128" in skipped["error"]
+    assert [(row["images"], row["encoder"]) for row in ours] == [(False, False), (True, False)]
     for row in ours:
         assert row["control_steps_per_s"] > 0 and row["c_physics_steps_per_s"] > 0
         assert row["c_pressing_physics_steps_per_s"] > 0
@@ -49,6 +64,21 @@ def test_peg_env_throughput_runs(tmp_path):
     (peer,) = [row for row in result["rows"] if "playground" in row]
     assert peer["playground"] == "FingerSpin"
     assert peer.get("control_steps_per_s", 0) > 0 or peer["error"]
+
+
+def test_the_peg_benchmarks_latent_rows_step_what_latent_ppo_sees():
+    """The encoder rows wrap the image env in the frozen representation of the `gpu` preset, as
+    latent PPO does: obs['state'] is z + proprio (shapes only: the subprocess run is at 16 px)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import peg_env_throughput
+
+    from envs.peg_insertion import PegConfig, PegInsertion
+    from mvt_jax import peg_pipeline
+
+    env = peg_env_throughput.latent_env(PegInsertion(PegConfig(image_size=64)))
+    latent = peg_pipeline.PRESETS["gpu"]().representation.model.latent_dim
+    assert env.observation_size == {"state": (latent + 8,)}
+    assert not env.env.config.flow_labels
 
 
 FAKE_BENCHMARK = """
