@@ -62,7 +62,7 @@ PROFILES = {
 
 
 # Row fields that tell one curve of a sweep from another (Playground peer rows carry their env).
-GROUP_KEYS = ("size", "shape", "images", "playground")
+GROUP_KEYS = ("size", "shape", "images", "encoder", "playground")
 
 
 def run_script(script: str, args: str, out: Path, timeout: float) -> dict:
