@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import argparse
+import importlib
 import json
+import shlex
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
+BENCHMARKS = ROOT / "benchmarks"
+# Every script with a command line (timing, gl_backend and torch_multimodal are its helpers).
+SCRIPTS = sorted(p.stem for p in BENCHMARKS.glob("*.py") if "def main(" in p.read_text())
 
 
 def _run(script: str, *args: str, tmp_path: Path) -> dict:
@@ -180,3 +188,45 @@ def test_peg_privileged_ppo_trains_and_scores_beside_the_heuristic(tmp_path):
     assert ppo_row["policy"] == "ppo-privileged" and heuristic["policy"] == "heuristic"
     assert ppo_row["train_seconds"] > 0 and ppo_row["eval_reward_curve"]
     assert 0.0 <= ppo_row["ever_inserted"] <= 1.0
+
+
+class _Parsed(Exception):
+    """Raised by parse_args in place of running the benchmark."""
+
+
+def _parse_only(script: str, argv: list[str], monkeypatch) -> argparse.Namespace:
+    """The script's main() up to its argument parsing: imports resolve and argv parses (an
+    unknown or badly typed argument exits 2), nothing is measured."""
+    sys.path.insert(0, str(BENCHMARKS))
+    module = importlib.import_module(script)
+    parse_args = argparse.ArgumentParser.parse_args
+
+    def parse_then_stop(self, args=None, namespace=None):
+        raise _Parsed(parse_args(self, args, namespace))
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
+    monkeypatch.setattr(sys, "argv", [f"{script}.py", *argv])  # the mains that read sys.argv
+    with pytest.raises(_Parsed) as parsed:
+        module.main(argv) if module.main.__code__.co_argcount else module.main()
+    return parsed.value.args[0]
+
+
+@pytest.mark.parametrize("profile", ["cpu", "gpu"], ids=["cpu-profile", "gpu-profile"])
+def test_run_all_profiles_name_real_scripts_with_arguments_they_accept(profile, monkeypatch):
+    """A typo in the gpu profile should not cost a GPU call to find: each entry parses here."""
+    sys.path.insert(0, str(BENCHMARKS))
+    import run_all
+
+    for script, args in run_all.PROFILES[profile].items():
+        assert Path(script).stem in SCRIPTS, script
+        namespace = _parse_only(Path(script).stem, [*shlex.split(args), "--json", "x"], monkeypatch)
+        assert str(namespace.json) == "x", script
+
+
+def test_every_benchmark_script_imports_and_builds_its_command_line(monkeypatch, capsys):
+    assert len(SCRIPTS) >= 10 and "run_all" in SCRIPTS
+    for script in SCRIPTS:
+        with pytest.raises(SystemExit) as done:
+            _parse_only(script, ["--help"], monkeypatch)
+        assert done.value.code == 0, script
+        assert "usage:" in capsys.readouterr().out, script
