@@ -221,7 +221,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
 
-    head = header("peg_env_throughput", image_size=args.image_size, steps=args.steps)
+    # What run_all's scaling plot draws: control steps/s, ours and the peers' (physics steps/s
+    # are 25x the same curves).
+    plot = ["control_steps_per_s", "c_control_steps_per_s", "c_pressing_control_steps_per_s"]
+    plot.append("opengl_rgbd_per_s")
+    head = header("peg_env_throughput", image_size=args.image_size, steps=args.steps, plot=plot)
     results = Results(args.json, head)
     for name in args.playground:
         env, why = playground_env(name)

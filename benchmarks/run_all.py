@@ -137,8 +137,33 @@ def markdown_section(result: dict, versions: str) -> str:
     return "\n".join(lines)
 
 
+def _series(rows: list[dict], keys: list[str]) -> list[tuple[str, list, bool]]:
+    """(label, [(worlds, value)], fixed) per key and curve (GROUP_KEYS) of a sweep. A peer
+    measured once at its own batch size (C MuJoCo, OpenGL) repeats one value in every row: it is
+    `fixed`, drawn once per key and setting as a level line, not as a curve."""
+    groups = sorted({tuple((k, row[k]) for k in GROUP_KEYS if k in row) for row in rows}, key=str)
+    series, levels = [], set()
+    for key in keys:
+        for group in groups:
+            sel = [r for r in rows if all(r.get(k) == v for k, v in group)]
+            pts = [(r["worlds"], r[key]) for r in sel if r.get(key)]
+            if not pts:
+                continue
+            fixed = len(pts) > 1 and len({v for _, v in pts}) == 1
+            if fixed:  # the same peer copied into each curve's rows: one line per setting
+                setting = tuple(kv for kv in group if kv[0] == "shape")
+                if (key, setting) in levels:
+                    continue
+                levels.add((key, setting))
+                group = setting
+            label = key.removesuffix("_per_s") + "".join(f" {k}={v}" for k, v in group)
+            series.append((label, pts, fixed))
+    return series
+
+
 def scaling_figure(results: list[dict], path: Path) -> Path | None:
-    """Log-log throughput and peak memory against worlds, one column per sweeping script."""
+    """Log-log throughput and peak memory against worlds, one column per sweeping script. A
+    script's header may name the columns to draw (`plot`), else every `*_per_s` column is."""
     sweeps = [r for r in results if any("worlds" in row for row in r.get("rows", []))]
     if not sweeps:
         return None
@@ -147,25 +172,32 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(sweeps), figsize=(4.2 * len(sweeps), 6.4), squeeze=False)
+    fig, axes = plt.subplots(
+        3,
+        len(sweeps),
+        figsize=(4.6 * len(sweeps), 9.0),
+        squeeze=False,
+        gridspec_kw={"height_ratios": [3, 2, 2]},
+    )
     for col, result in enumerate(sweeps):
-        rows = [row for row in result["rows"] if "worlds" in row]
-        keys = sorted({k for row in rows for k in row if k.endswith("_per_s")})
-        groups = sorted({tuple((k, row[k]) for k in GROUP_KEYS if k in row) for row in rows})
-        for key in keys:
-            for group in groups:
-                sel = [r for r in rows if all(r.get(k) == v for k, v in group)]
-                pts = [(r["worlds"], r[key]) for r in sel if r.get(key)]
-                if len(pts) >= 1:
-                    label = key + "".join(f" {k}={v}" for k, v in group)
-                    axes[0][col].plot(*zip(*pts, strict=True), "o-", label=label)
+        rows = [row for row in result["rows"] if "worlds" in row and not row.get("error")]
+        keys = result.get("plot") or sorted(
+            {k for row in rows for k in row if k.endswith("_per_s")}
+        )
+        top, legend = axes[0][col], axes[2][col]
+        for label, pts, fixed in _series(rows, keys):
+            if fixed:
+                top.axhline(pts[0][1], ls="--", lw=1, color=f"C{len(top.lines) % 10}", label=label)
+            else:
+                top.plot(*zip(*pts, strict=True), "o-", label=label)
         mem = [
             (r["worlds"], r["peak_memory_bytes"] / 2**30)
             for r in rows
             if r.get("peak_memory_bytes")
         ]
         if mem:
-            axes[1][col].plot(*zip(*mem, strict=True), "s-", color="k")
+            # The process's peak so far (timing.peak_memory_bytes): points, not a curve.
+            axes[1][col].plot(*zip(*sorted(mem), strict=True), "s", color="k")
         else:
             axes[1][col].text(
                 0.5,
@@ -175,12 +207,15 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
                 va="center",
                 transform=axes[1][col].transAxes,
             )
-        axes[0][col].set_title(f"{result['benchmark']}\n{result.get('device', '')}", fontsize=8)
-        axes[0][col].legend(fontsize=5)
+        top.set_title(f"{result['benchmark']}\n{result.get('device', '')}", fontsize=8)
+        # The legend gets a panel of its own: over the curves it hid them (and the title).
+        handles, labels = top.get_legend_handles_labels()
+        legend.axis("off")
+        legend.legend(handles, labels, fontsize=6, loc="upper center", ncol=1, frameon=False)
         axes[1][col].set_xlabel("worlds")
-        axes[0][col].set_ylabel("per second")
+        top.set_ylabel("per second (dashed: a peer at its own batch)")
         axes[1][col].set_ylabel("peak accelerator memory (GiB)")
-        for ax in axes[:, col]:
+        for ax in axes[:2, col]:
             ax.set_xscale("log")
             if ax.has_data():
                 ax.set_yscale("log")

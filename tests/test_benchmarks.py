@@ -122,6 +122,26 @@ def test_run_all_appends_sections_and_draws_the_scaling_plot(tmp_path, monkeypat
     assert [row["worlds"] for row in result["rows"]] == [4, 16]
 
 
+def test_the_scaling_plot_draws_a_peer_measured_once_as_one_level_line():
+    sys.path.insert(0, str(BENCHMARKS))
+    import run_all
+
+    rows = [
+        {"worlds": w, "images": images, "ours_per_s": w * (1 + images), "c_per_s": 7.0}
+        for w in (4, 16)
+        for images in (False, True)
+    ]
+    series = {
+        label: (pts, fixed)
+        for label, pts, fixed in run_all._series(rows, ["ours_per_s", "c_per_s"])
+    }
+    assert series == {
+        "ours images=False": ([(4, 4), (16, 16)], False),
+        "ours images=True": ([(4, 8), (16, 32)], False),
+        "c": ([(4, 7.0), (16, 7.0)], True),  # copied into both curves' rows: drawn once
+    }
+
+
 def test_run_all_reports_a_failed_script_instead_of_hiding_it():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import run_all
