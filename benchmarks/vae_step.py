@@ -1,7 +1,7 @@
 """Time the group VAE's training step per decoder upsampling and per epoch form.
 
   python benchmarks/vae_step.py [--sizes 32 64] [--batch 32] [--reps 10] [--slices 16 8]
-                                [--quick-vae]
+                                [--quick-vae] [--json PATH]
 
 For the report's stride-2 transposed convolutions and for sub-pixel upsampling
 (VAEConfig.upsampling): one jitted gradient of the vae1 loss (compile time, then the median of
@@ -17,10 +17,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from timing import Results, header
 
 from mvt_jax import group_study, losses, pretrain
 from mvt_jax.models.conv_vae import VAEConfig
@@ -97,9 +99,9 @@ def main() -> None:
     parser.add_argument("--reps", type=int, default=10)
     parser.add_argument("--slices", type=int, nargs="+", default=[16, 8])
     parser.add_argument("--quick-vae", action="store_true", help="the quick preset's widths")
+    parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    device = jax.devices()[0]
-    print(f"device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}")
+    results = Results(args.json, header("vae_step", batch=args.batch, quick_vae=args.quick_vae))
     for size in args.sizes:
         for upsampling in ("transpose", "subpixel"):
             common = (size, upsampling, args.batch)
@@ -116,6 +118,11 @@ def main() -> None:
                 + ", ".join(f"{m}: {t * 1e3:.1f} ms" for m, t in sliced.items())
                 + f" (CPU default {pretrain.cpu_micro_batch(size * size)})"
             )
+            row = {"size": size, "upsampling": upsampling, "compile_s": compile_s}
+            row.update(gradient_ms=median * 1e3, scan_step_ms=scanned * 1e3)
+            row.update(loop_step_ms=looped * 1e3)
+            row.update({f"slices_{m}_step_ms": t * 1e3 for m, t in sliced.items()})
+            results.add(row)
 
 
 if __name__ == "__main__":
