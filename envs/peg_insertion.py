@@ -163,16 +163,28 @@ def cross_section(shape: str, apothem: float) -> np.ndarray:
 
 def hole_walls(verts: np.ndarray, clearance: float, thickness: float) -> list[tuple]:
     """One box per side: (centre xy, yaw, half-length, half-thickness) with its inner face at the
-    side's offset + clearance. Half-lengths are the side's scaled by (offset + c + t) / offset
-    about the centroid, so neighbouring walls meet (exact for regular polygons)."""
+    side's offset + clearance. Each box runs along its side between the corners of the walls'
+    outer outline (the cross-section with every side pushed out by clearance + thickness), so
+    neighbouring walls overlap at every corner and the ring is closed for any convex polygon, not
+    only regular ones (the semicircle's arc sides do not face its centroid)."""
+    edges = np.roll(verts, -1, axis=0) - verts
+    tangents = edges / np.linalg.norm(edges, axis=1, keepdims=True)
+    normals = np.stack([tangents[:, 1], -tangents[:, 0]], axis=1)  # outward (CCW polygon)
+    offsets = np.sum(verts * normals, axis=1)  # each side's distance from the centroid
+    # Corner i of the outer outline is where sides i - 1 and i, pushed out, meet.
+    pushed = offsets + clearance + thickness
+    outer = np.array(
+        [
+            np.linalg.solve(np.stack([normals[i - 1], normals[i]]), pushed[[i - 1, i]])
+            for i in range(len(verts))
+        ]
+    )
     walls = []
-    for a, b in zip(verts, np.roll(verts, -1, axis=0), strict=True):
-        mid, edge = (a + b) / 2.0, b - a
-        normal = np.array([edge[1], -edge[0]]) / np.linalg.norm(edge)  # outward (CCW polygon)
-        offset = float(mid @ normal)
+    for i, (tangent, normal, offset) in enumerate(zip(tangents, normals, offsets, strict=True)):
         inner = offset + clearance
-        half_len = np.linalg.norm(edge) / 2.0 * (inner + thickness) / offset
-        centre = normal * (inner + thickness / 2.0)
+        ends = np.array([outer[i] @ tangent, outer[(i + 1) % len(verts)] @ tangent])
+        centre = normal * (inner + thickness / 2.0) + tangent * ends.mean()
+        half_len = abs(ends[1] - ends[0]) / 2.0
         walls.append((centre, math.atan2(normal[1], normal[0]), half_len, thickness / 2.0))
     return walls
 

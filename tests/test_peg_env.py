@@ -164,6 +164,37 @@ def test_hole_walls_sit_at_the_clearance(shape):
         np.testing.assert_allclose(gap.min(), 0.002, atol=1e-9)
 
 
+@pytest.mark.parametrize("shape", ["square", "triangle", "hexagon", "round", "semicircle"])
+def test_hole_walls_close_the_ring(shape):
+    """Every point of the ring the walls should fill (between the clearance outline and the
+    outline a wall thickness further out) lies in some wall box: no slot at a corner. The
+    semicircle's walls, centred on its centroid's normals, left slots of up to ~1.6 mm there."""
+    clearance, thickness = 0.002, 0.01
+    verts = cross_section(shape, 0.011)
+    boxes = hole_walls(verts, clearance, thickness)
+    edges = np.roll(verts, -1, axis=0) - verts
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1) / np.linalg.norm(edges, axis=1)[:, None]
+    offsets = np.sum(verts * normals, axis=1)
+    # Points by angle around the centroid, at depths through the wall: the ring at angle a and
+    # depth d is the outline with every side pushed out by clearance + d, along direction a.
+    angles = np.linspace(-np.pi, np.pi, 2001)
+    directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    for depth in np.linspace(0.05, 0.95, 7) * thickness:
+        radius = np.min(
+            (offsets + clearance + depth)[None] / np.maximum(directions @ normals.T, 1e-9), axis=1
+        )
+        points = directions * radius[:, None]
+        inside = np.zeros(len(points), bool)
+        for centre, yaw, half_len, half_t in boxes:
+            normal = np.array([np.cos(yaw), np.sin(yaw)])
+            tangent = np.array([-normal[1], normal[0]])
+            rel = points - centre
+            inside |= (np.abs(rel @ normal) <= half_t + 1e-12) & (
+                np.abs(rel @ tangent) <= half_len + 1e-12
+            )
+        assert inside.all(), f"{(~inside).sum()} ring points outside every wall at depth {depth}"
+
+
 def test_clear_errors_for_bad_configs():
     with pytest.raises(ValueError, match="unknown peg_shape 'star'"):
         PegInsertion(PegConfig(peg_shape="star"))
