@@ -150,8 +150,8 @@ def _series(rows: list[dict], keys: list[str]) -> list[tuple[str, list, bool]]:
             if not pts:
                 continue
             fixed = len(pts) > 1 and len({v for _, v in pts}) == 1
-            if fixed:  # the same peer copied into each curve's rows: one line per setting
-                setting = tuple(kv for kv in group if kv[0] == "shape")
+            if fixed:  # the same peer copied into each curve's rows: one line per scene/size
+                setting = tuple(kv for kv in group if kv[0] not in ("images", "encoder"))
                 if (key, setting) in levels:
                     continue
                 levels.add((key, setting))

@@ -127,19 +127,27 @@ def test_the_scaling_plot_draws_a_peer_measured_once_as_one_level_line():
     import run_all
 
     rows = [
-        {"worlds": w, "images": images, "ours_per_s": w * (1 + images), "c_per_s": 7.0}
+        {
+            "worlds": w,
+            "size": size,
+            "images": images,
+            "ours_per_s": w * (1 + images),
+            "c_per_s": size,
+        }
         for w in (4, 16)
+        for size in (64, 128)
         for images in (False, True)
     ]
     series = {
         label: (pts, fixed)
         for label, pts, fixed in run_all._series(rows, ["ours_per_s", "c_per_s"])
     }
-    assert series == {
-        "ours images=False": ([(4, 4), (16, 16)], False),
-        "ours images=True": ([(4, 8), (16, 32)], False),
-        "c": ([(4, 7.0), (16, 7.0)], True),  # copied into both curves' rows: drawn once
-    }
+    assert series["ours size=64 images=False"] == ([(4, 4), (16, 16)], False)
+    assert series["ours size=128 images=True"] == ([(4, 8), (16, 32)], False)
+    # A peer copied into the rows with and without images: one level line per size.
+    assert series["c size=64"] == ([(4, 64), (16, 64)], True)
+    assert series["c size=128"] == ([(4, 128), (16, 128)], True)
+    assert len(series) == 6
 
 
 def test_run_all_reports_a_failed_script_instead_of_hiding_it():
