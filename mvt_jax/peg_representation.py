@@ -388,7 +388,9 @@ def init_params(model: MultimodalModel, seed: int):
         "proprio": jnp.zeros((1, 8)),
         "action": jnp.zeros((1, cfg.action_dim)),
     }
-    return model.init(jax.random.PRNGKey(seed), sample)["params"]
+    # Jitted: an eager flax init runs every initialiser and layer op by op (26 s for this model
+    # on 2 CPU cores; one compile instead).
+    return jax.jit(model.init)(jax.random.PRNGKey(seed), sample)["params"]
 
 
 @dataclasses.dataclass(frozen=True)
