@@ -50,13 +50,13 @@ def scan_rate(step, observe, state, worlds: int, max_speed: float, steps: int, r
     return compile_s, timed(compiled, state, jax.random.PRNGKey(1), reps=reps)
 
 
-def latent_env(env: GroupOrientation, seed: int = 0) -> PolicyObservation:
+def latent_env(env: GroupOrientation, action_scale: float = 1.0, seed: int = 0):
     """The env as latent PPO steps it: obs['state'] = the mean of q(z | image) of the `gpu`
-    preset's VAE (fresh parameters)."""
+    preset's VAE (fresh parameters); ppo_throughput.py trains on it too."""
     shape = (env.config.image_size, env.config.image_size)
     model = group_study.build_model("vae1", pipeline.PRESETS["gpu"]().study, shape)
     encode = vae_encoder(model, group_study.init_params(model, shape, seed))
-    return PolicyObservation(env, "latent", encode)
+    return PolicyObservation(env, "latent", encode, action_scale=action_scale)
 
 
 def measure(env: GroupOrientation, worlds: int, steps: int, reps: int, encoder: bool) -> dict:

@@ -52,7 +52,6 @@ from envs.peg_insertion import PegConfig, PegInsertion
 from mvt_jax import peg_pipeline
 from mvt_jax import peg_representation as rep
 from mvt_jax.models.multimodal import MultimodalModel
-from mvt_jax.policy.observation import PolicyObservation
 
 
 def random_action_steps(
@@ -94,19 +93,17 @@ def mjx_control_steps(env, worlds: int, steps: int, reps: int) -> dict:
     return random_action_steps(env, 4, env.config.substeps, worlds, steps, reps, observed)
 
 
-def latent_env(image_env: PegInsertion, seed: int = 0) -> PolicyObservation:
+def latent_env(image_env: PegInsertion, seed: int = 0):
     """The env as the latent PPO policy steps it: images rendered, then the frozen encoder of the
     `gpu` preset's representation (fresh parameters: the same compute as trained ones) on RGB,
     depth, F/T and proprio, obs['state'] = z + proprio. No flow labels (policies read none)."""
-    cfg = peg_pipeline.PRESETS["gpu"]()
-    name = cfg.representations[0]
-    model_cfg = peg_pipeline.representation_config(cfg, name).model
+    cfg = dataclasses.replace(peg_pipeline.PRESETS["gpu"](), env=image_env.config)
+    model_cfg = peg_pipeline.representation_config(cfg, cfg.representations[0]).model
     model_cfg = dataclasses.replace(model_cfg, image_size=image_env.config.image_size)
     model_cfg.validate()  # the representation takes 64 or 128 px: say so, not a shape error
     model = MultimodalModel(model_cfg)
     encode = peg_pipeline.representation_encoder(model, rep.init_params(model, seed))
-    env = PegInsertion(dataclasses.replace(image_env.config, flow_labels=False))
-    return PolicyObservation(env, "latent", encode, extra_keys=("proprio",))
+    return peg_pipeline.latent_policy_env(peg_pipeline.acting_env(cfg), encode)
 
 
 def playground_env(name: str):

@@ -7,8 +7,9 @@ Each observation kind runs brax's PPO (`mvt_jax.policy.ppo.train`, the trainer t
 two epochs of `iterations` training iterations. brax times each epoch (`training/sps`): the first
 includes the compile of the training step, the second does not, so the second is the throughput and
 the difference of the two epoch times is the compile. The latent encoder is a freshly initialised
-VAE of the study (the same compute as a trained one). Every kind renders the 64x64 image in the
-env step (the group env always does); `privileged` then ignores it.
+VAE of the `gpu` preset (group_env_throughput.latent_env; the same compute as a trained one).
+Every kind renders the 64x64 image in the env step (the group env always does); `privileged`
+then ignores it.
 """
 
 from __future__ import annotations
@@ -20,23 +21,19 @@ import time
 from pathlib import Path
 
 import timing
+from group_env_throughput import latent_env
 
 from envs.group_orientation import GroupConfig, GroupOrientation
-from mvt_jax import group_study
 from mvt_jax.policy import ppo
-from mvt_jax.policy.observation import PolicyObservation, vae_encoder
+from mvt_jax.policy.observation import PolicyObservation
 
 
 def policy_env(kind: str, image_size: int) -> PolicyObservation:
-    env_cfg = GroupConfig(image_size=image_size)
-    encode = None
+    env = GroupOrientation(GroupConfig(image_size=image_size))
+    scale = env.config.max_angular_speed
     if kind == "latent":
-        shape = (image_size, image_size)
-        model = group_study.build_model("vae1", group_study.StudyConfig(), shape)
-        encode = vae_encoder(model, group_study.init_params(model, shape, 0))
-    return PolicyObservation(
-        GroupOrientation(env_cfg), kind, encode, action_scale=env_cfg.max_angular_speed
-    )
+        return latent_env(env, action_scale=scale)
+    return PolicyObservation(env, kind, action_scale=scale)
 
 
 def measure(kind: str, args) -> dict:

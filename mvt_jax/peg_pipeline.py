@@ -413,8 +413,12 @@ def policy_env(cfg: PegTrainConfig, name: str, representations: dict[str, Path],
     one to wrap (evaluation's, shared by every policy), else one made for this policy."""
     if name == "ppo-privileged":
         return PolicyObservation(env or acting_env(cfg, images=False), "privileged")
-    env = env or acting_env(cfg)
     encode = frozen_encoder(representations[name.removeprefix("ppo-latent-")])[0]
+    return latent_policy_env(env or acting_env(cfg), encode)
+
+
+def latent_policy_env(env: PegInsertion, encode) -> PolicyObservation:
+    """What a latent peg policy reads: obs['state'] = z of `encode` + proprio."""
     return PolicyObservation(env, "latent", encode, extra_keys=("proprio",))
 
 
