@@ -259,7 +259,8 @@ def test_reconstruction_baseline_decodes_its_inputs_and_learns(peg_data):
 
     cfg = MultimodalConfig(objective="reconstruction", modalities=("rgb", "ft", "proprio"))
     model = MultimodalModel(cfg)
-    batch = jax.tree.map(jnp.asarray, batch_of(peg_data, peg_data["train_index"][:8]))
+    # 4 samples: a training step of this conv decoder costs ~1.4 s at the tests' -O0 (conftest).
+    batch = jax.tree.map(jnp.asarray, batch_of(peg_data, peg_data["train_index"][:4]))
     params = model.init(jax.random.PRNGKey(0), batch, jax.random.PRNGKey(1))["params"]
     assert not {"flow", "contact", "pairing", "ee", "depth"} & set(params)
     out = model.apply({"params": params}, batch, jax.random.PRNGKey(2))
