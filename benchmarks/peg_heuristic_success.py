@@ -4,13 +4,16 @@
 
 `--worlds` episodes of `--steps` control steps per shape, scored as the pipeline's evaluation
 scores every policy (peg_pipeline.success_rates: one jitted program, vmapped worlds; images off;
-exact hole knowledge, optional `--aim-error` in metres). Reports the fraction of
-episodes inserted at the last step, ever inserted, and the median first-success step.
+exact hole knowledge, optional `--aim-error` in metres towards each `--aim-angle`, degrees from
+the world's +x axis). Reports the fraction of episodes inserted at the last step, ever inserted,
+and the median first-success step.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
+import math
 import sys
 from pathlib import Path
 
@@ -21,9 +24,12 @@ from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
 from mvt_jax.peg_pipeline import success_rates
 
 
-def success(env: PegInsertion, worlds: int, steps: int, aim_error: float, seed: int) -> dict:
+def success(
+    env: PegInsertion, worlds: int, steps: int, aim_error: float, seed: int, aim_angle: float = 0.0
+) -> dict:
     """The heuristic's rates, scored by the pipeline's own evaluation (success_rates)."""
-    aim = jnp.array([aim_error, 0.0])
+    angle = math.radians(aim_angle)
+    aim = jnp.array([aim_error * math.cos(angle), aim_error * math.sin(angle)])
     policy = {"heuristic": lambda state, key: heuristic_action(env, state, aim)}
     return success_rates(env, policy, worlds, steps, seed)["heuristic"]
 
@@ -34,22 +40,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--worlds", type=int, default=64)
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--aim-error", type=float, default=0.0)
+    parser.add_argument("--aim-angle", type=float, nargs="+", default=[0.0])
     parser.add_argument("--seed", type=int, default=123)
     default = PegConfig()
     add_solver_argument(parser, (default.solver_iterations, default.ls_iterations))
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
+    if args.aim_error < 0:
+        parser.error(f"--aim-error must be >= 0, got {args.aim_error}")
     head = header("peg_heuristic_success", worlds=args.worlds, steps=args.steps)
     results = Results(args.json, head)
     for shape in args.shapes:
-        for iterations, ls in args.solver:
+        for (iterations, ls), angle in itertools.product(args.solver, args.aim_angle):
             cfg = PegConfig(
                 peg_shape=shape, image_size=0, solver_iterations=iterations, ls_iterations=ls
             )
             row = {"shape": shape, "solver_iterations": iterations, "ls_iterations": ls}
-            row.update(
-                success(PegInsertion(cfg), args.worlds, args.steps, args.aim_error, args.seed)
-            )
+            row.update({"aim_error": args.aim_error, "aim_angle": angle})
+            env = PegInsertion(cfg)
+            row.update(success(env, args.worlds, args.steps, args.aim_error, args.seed, angle))
             results.add(row)
     return 0
 

@@ -258,3 +258,13 @@ def test_every_benchmark_script_imports_and_builds_its_command_line(monkeypatch,
             _parse_only(script, ["--help"], monkeypatch)
         assert done.value.code == 0, script
         assert "usage:" in capsys.readouterr().out, script
+
+
+def test_the_heuristic_benchmark_refuses_a_negative_aim_error_before_compiling(capsys):
+    sys.path.insert(0, str(BENCHMARKS))
+    import peg_heuristic_success
+
+    with pytest.raises(SystemExit) as refused:
+        peg_heuristic_success.main(["--aim-error", "-0.001", "--aim-angle", "0", "90"])
+    assert refused.value.code == 2
+    assert "--aim-error must be >= 0" in capsys.readouterr().err
