@@ -293,8 +293,8 @@ def test_the_latent_observation_is_the_frozen_encoder_of_the_rendered_frame(grou
     expected = model.apply(params, frame, method=VAE.encode)[0]
     np.testing.assert_allclose(env.observe(raw.obs)["state"], expected, rtol=1e-5, atol=1e-6)
     # reset renders the frame inside another compiled program, whose rounding may move a pixel
-    # to the neighbouring uint8 level (seen at -O0: z moved by 3e-5); another frame or other
-    # params would move z by ~0.1.
+    # to the neighbouring uint8 level (seen at -O0: z moved by 3e-5); another reset's frame
+    # moved z by 0.027, other params by 0.55.
     np.testing.assert_allclose(wrapped.obs["state"], expected, atol=2e-4)
     # The encoder is frozen: no gradient reaches its params through the observation.
     grad = jax.grad(lambda img: jnp.sum(env.observe({"pixels/rgb": img})["state"]))(
