@@ -12,7 +12,6 @@ and the median first-success step.
 from __future__ import annotations
 
 import argparse
-import itertools
 import math
 import sys
 from pathlib import Path
@@ -51,15 +50,16 @@ def main(argv: list[str] | None = None) -> int:
     head = header("peg_heuristic_success", worlds=args.worlds, steps=args.steps)
     results = Results(args.json, head)
     for shape in args.shapes:
-        for (iterations, ls), angle in itertools.product(args.solver, args.aim_angle):
+        for iterations, ls in args.solver:
             cfg = PegConfig(
                 peg_shape=shape, image_size=0, solver_iterations=iterations, ls_iterations=ls
             )
-            row = {"shape": shape, "solver_iterations": iterations, "ls_iterations": ls}
-            row.update({"aim_error": args.aim_error, "aim_angle": angle})
             env = PegInsertion(cfg)
-            row.update(success(env, args.worlds, args.steps, args.aim_error, args.seed, angle))
-            results.add(row)
+            for angle in args.aim_angle:  # each angle compiles its rollouts (the aim is a constant)
+                row = {"shape": shape, "solver_iterations": iterations, "ls_iterations": ls}
+                row.update({"aim_error": args.aim_error, "aim_angle": angle})
+                row.update(success(env, args.worlds, args.steps, args.aim_error, args.seed, angle))
+                results.add(row)
     return 0
 
 

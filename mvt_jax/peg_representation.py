@@ -388,8 +388,8 @@ def init_params(model: MultimodalModel, seed: int):
         "proprio": jnp.zeros((1, 8)),
         "action": jnp.zeros((1, cfg.action_dim)),
     }
-    # Jitted: an eager flax init runs every initialiser and layer op by op (26 s for this model
-    # on 2 CPU cores; one compile instead).
+    # Jitted: an eager flax init runs every initialiser and layer op by op; one compile instead
+    # (the throughput benchmark's latent peg env built in 26.6 s eager, 22.8 s jitted, 2 cores).
     return jax.jit(model.init)(jax.random.PRNGKey(seed), sample)["params"]
 
 

@@ -260,8 +260,8 @@ def test_every_benchmark_script_imports_and_builds_its_command_line(monkeypatch,
         assert "usage:" in capsys.readouterr().out, script
 
 
-def test_the_heuristic_benchmark_refuses_a_negative_aim_error_before_compiling(capsys):
-    sys.path.insert(0, str(BENCHMARKS))
+def test_the_heuristic_benchmark_refuses_a_negative_aim_error_before_compiling(capsys, monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
     import peg_heuristic_success
 
     with pytest.raises(SystemExit) as refused:
