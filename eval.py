@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 
 from envs.group_orientation import GroupOrientation
-from mvt_jax import cli, evaluate, group_study, peg_pipeline, pipeline, viz
+from mvt_jax import cli, evaluate, files, group_study, peg_pipeline, pipeline, viz
 
 BUILTIN_POLICIES = {"perfect": evaluate.perfect_policy, "random": evaluate.uniform_random_policy}
 
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
             "rows": rows,
         }
         opts.json.parent.mkdir(parents=True, exist_ok=True)
-        opts.json.write_text(json.dumps(payload, indent=2))
+        files.write_json(opts.json, payload)
     return 0
 
 
@@ -164,7 +164,7 @@ def _save_run_outputs(opts, best: str, frames, rows: list[dict]) -> int:
     print(f"[eval] wrote {gif}")
     if opts.json:
         opts.json.parent.mkdir(parents=True, exist_ok=True)
-        opts.json.write_text(json.dumps({"run": str(opts.run_dir), "rows": rows}, indent=2))
+        files.write_json(opts.json, {"run": str(opts.run_dir), "rows": rows})
     return 0
 
 

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.conversation import wrap_angle
-from mvt_jax import augment, losses, pretrain
+from mvt_jax import augment, files, losses, pretrain
 from mvt_jax import config as config_lib
 from mvt_jax.config import require
 from mvt_jax.data.group import to_uint8
@@ -191,13 +191,24 @@ def split_by_run(source: np.ndarray, run: np.ndarray, val_fraction: float, seed:
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
 
-def save_checkpoint(folder: Path, name: str, cfg: StudyConfig, image_shape, params, extra: dict):
-    """Writes folder/params (orbax) and folder/model.json (what load_checkpoint rebuilds)."""
+def save_checkpoint(
+    folder: Path,
+    name: str,
+    cfg: StudyConfig,
+    image_shape,
+    params,
+    extra: dict,
+    history: list[dict] | None = None,
+):
+    """Writes folder/params (orbax), folder/history.json (if given) and, last, folder/model.json:
+    what load_checkpoint rebuilds, and what marks the checkpoint finished for a resumed run."""
     folder = Path(folder).resolve()
     folder.mkdir(parents=True, exist_ok=True)
     pretrain.save_params(folder / "params", params)
+    if history is not None:
+        files.write_json(folder / "history.json", history, indent=None)
     meta = {"model": name, "image_shape": list(image_shape), "study": config_lib.to_dict(cfg)}
-    (folder / "model.json").write_text(json.dumps(dict(meta, **extra), indent=2))
+    files.write_json(folder / "model.json", dict(meta, **extra))
 
 
 def load_checkpoint(folder: str | Path):
@@ -276,8 +287,7 @@ def _image_branch(folder: Path, cfg, image_shape, data, split, seed, log):
     params, history, seconds = _fit_logged(
         IMAGE_BRANCH, params, model, first, cfg, data, split, seed + 100, log
     )
-    save_checkpoint(out, "vae2", cfg, image_shape, params, {"train_seconds": seconds})
-    (out / "history.json").write_text(json.dumps(history))
+    save_checkpoint(out, "vae2", cfg, image_shape, params, {"train_seconds": seconds}, history)
     return params, history, seconds
 
 
@@ -334,8 +344,7 @@ def train_models(
             "train_samples": int(len(split[0])),
             "val_samples": int(len(split[1])),
         }
-        save_checkpoint(out, name, cfg, image_shape, params, extra)
-        (out / "history.json").write_text(json.dumps(history))
+        save_checkpoint(out, name, cfg, image_shape, params, extra, history)
         print(f"[pretrain] {name}: best validation action loss {best:.4f} in {seconds:.0f} s")
     return existing_checkpoints(folder, cfg.models)
 

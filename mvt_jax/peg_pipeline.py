@@ -24,7 +24,7 @@ import numpy as np
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action, random_action
 from mvt_jax import config as config_lib
-from mvt_jax import evaluate, viz
+from mvt_jax import evaluate, files, viz
 from mvt_jax import peg_representation as rep
 from mvt_jax.config import require
 from mvt_jax.data import peg as peg_data
@@ -333,10 +333,8 @@ def stage_pretrain(folder: Path, cfg: PegTrainConfig, data: dict) -> dict[str, P
                 out,
                 log=lambda r, name=name: log_metrics(folder, dict(r, model=name)),
             )
-            finished.write_text(
-                json.dumps(
-                    {"train_seconds": time.perf_counter() - start, "history": history}, indent=2
-                )
+            files.write_json(
+                finished, {"train_seconds": time.perf_counter() - start, "history": history}
             )
             viz.metric_panels(
                 history, representation_panels(history), folder / "figures" / f"{name}.png", name
@@ -531,7 +529,7 @@ def stage_evaluate(
             return saved["rows"]
     rows = score_run(cfg, folder, policies, eval_cfg)
     if eval_cfg == cfg.eval:
-        path.write_text(json.dumps({"eval": config_lib.to_dict(eval_cfg), "rows": rows}, indent=2))
+        files.write_json(path, {"eval": config_lib.to_dict(eval_cfg), "rows": rows})
         success = {f"eval/{r['policy']}/success": r["success_at_end"] for r in rows}
         log_metrics(folder, {"stage": "eval", **success})
     return rows
@@ -661,14 +659,15 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
     timing = clock.finish(folder)
     print(timing)
     report = folder / "report.md"
-    report.write_text(
+    files.write_text(
+        report,
         f"# {folder.name}\n\npeg task, preset `{cfg.preset}`, seed {cfg.seed}, "
         f"{cfg.env.peg_shape} peg\n\n## Dataset\n\n"
         + "\n".join(f"- {line}" for line in summary.splitlines())
         + "\n\n"
         + tables
         + "\n"
-        + timing
+        + timing,
     )
     print(f"wrote {report}")
     return folder

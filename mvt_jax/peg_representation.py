@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from envs.peg_insertion import PROPRIO_POSE, PegConfig, PegInsertion
 from mvt_jax import config as config_lib
-from mvt_jax import sharding
+from mvt_jax import files, sharding
 from mvt_jax.config import require
 from mvt_jax.data.peg import BATCH_KEYS, INDEX_KEYS, PegDataConfig, batch_of, collect
 from mvt_jax.models.multimodal import (
@@ -353,7 +353,7 @@ def train(
     if probe:
         log({"epoch": meta["epoch"], **probe})
         meta.update(probe)
-        (folder / "model.json").write_text(json.dumps(meta, indent=2))
+        files.write_json(folder / "model.json", meta)
     return params, history
 
 
@@ -361,7 +361,7 @@ def save_representation(folder: Path, cfg: RepresentationConfig, params, extra: 
     folder.mkdir(parents=True, exist_ok=True)
     save_params(folder / "params", params)
     meta = {"representation": config_lib.to_dict(cfg), **extra}
-    (folder / "model.json").write_text(json.dumps(meta, indent=2))
+    files.write_json(folder / "model.json", meta)
 
 
 def load_representation(folder: str | Path):
@@ -417,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     folder = Path(run.folder)
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "config.json").write_text(json.dumps(config_lib.to_dict(run), indent=2))
+    files.write_json(folder / "config.json", config_lib.to_dict(run))
     data = collect(PegInsertion(run.env), run.data, seed=run.representation.seed)
     with (folder / "metrics.jsonl").open("a") as metrics:
 

@@ -21,7 +21,7 @@ import numpy as np
 from envs.conversation import ConversationConfig
 from envs.group_orientation import GroupConfig, GroupOrientation
 from mvt_jax import config as config_lib
-from mvt_jax import evaluate, group_study, peg_pipeline, viz
+from mvt_jax import evaluate, files, group_study, peg_pipeline, viz
 from mvt_jax.config import require
 from mvt_jax.data import group as group_data
 from mvt_jax.data import store
@@ -380,9 +380,7 @@ def stage_evaluate(
             print(f"[eval] reusing {path}")
             return rows
     rows = score_run(cfg, checkpoints, policies)
-    path.write_text(
-        json.dumps({"runs": cfg.eval.runs, "steps": cfg.eval.steps, "rows": rows}, indent=2)
-    )
+    files.write_json(path, {"runs": cfg.eval.runs, "steps": cfg.eval.steps, "rows": rows})
     log_metrics(
         folder, {"stage": "eval", **{f"eval/{r['policy']}/median": r["median"] for r in rows}}
     )
@@ -468,14 +466,15 @@ def train(
     report = folder / "report.md"
     timing = clock.finish(folder)
     print(timing)
-    report.write_text(
+    files.write_text(
+        report,
         f"# {folder.name}\n\npreset `{cfg.preset}`, seed {cfg.seed}\n\n## Dataset\n\n"
         + "\n".join(f"- {line}" for line in summary.splitlines())
         + f"\n\n![dataset]({figure.relative_to(folder)})\n\n"
         + f"## Closed-loop scores ({cfg.eval.runs} runs x {cfg.eval.steps} steps)\n\n"
         + evaluate.markdown_table(rows)
         + "\n\n"
-        + timing
+        + timing,
     )
     print(f"wrote {report}")
     return folder

@@ -17,6 +17,7 @@ from pathlib import Path
 from tensorboardX import SummaryWriter
 
 from mvt_jax import config as config_lib
+from mvt_jax import files
 
 
 def run_folder(cfg) -> Path:
@@ -51,7 +52,7 @@ def open_run(cfg) -> Path:
                 "choose another --config.run_dir"
             )
     folder.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(saved, indent=2))
+    files.write_json(path, saved)
     return folder
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+from pathlib import Path
 
 import chex
 import jax
@@ -13,7 +14,7 @@ import numpy as np
 import optax
 import pytest
 
-from mvt_jax import evaluate, group_study, losses, pretrain, viz
+from mvt_jax import evaluate, files, group_study, losses, pretrain, viz
 from mvt_jax.models.cnn import CNNPolicy, ConvConfig
 from mvt_jax.models.conv_vae import VAE, VAEConfig, depth_to_space
 
@@ -452,3 +453,27 @@ def test_the_latent_traversal_walks_each_dimension_around_the_data_mean():
     np.testing.assert_allclose(grid[0, :, 1], 12)
     np.testing.assert_allclose(grid[1, :, 1], [8, 10, 12, 14, 16])
     np.testing.assert_allclose(grid[1, :, 0], 1)
+
+
+def test_a_crash_before_the_checkpoint_is_complete_leaves_the_model_to_train_again(
+    tiny_data, tmp_path, monkeypatch
+):
+    """model.json, what marks a checkpoint finished, is written last: a run killed while it
+    writes the loss history must train that model again, not count it done without a history
+    (the loss figures and a resumed vae2/vae3 read it)."""
+    arrays, _ = tiny_data
+    cfg = dataclasses.replace(CFG, models=("cnn",), epochs=1)
+    write_json = files.write_json
+
+    def killed_at_the_history(path, value, indent=2):
+        if Path(path).name == "history.json":
+            raise KeyboardInterrupt
+        write_json(path, value, indent)
+
+    monkeypatch.setattr(files, "write_json", killed_at_the_history)
+    with pytest.raises(KeyboardInterrupt):
+        group_study.train_models(arrays, cfg, tmp_path, seed=0)
+    assert group_study.existing_checkpoints(tmp_path, cfg.models) == {}
+    monkeypatch.undo()
+    assert list(group_study.train_models(arrays, cfg, tmp_path, seed=0)) == ["cnn"]
+    assert json.loads((tmp_path / "cnn" / "history.json").read_text())[0]["epoch"] >= 0

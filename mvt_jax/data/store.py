@@ -1,6 +1,6 @@
 """Dataset files: arrays in one .npz, metadata (config, seed, checksum) in a .json beside it.
 
-Both are written to a temporary name and renamed into place, so a crash never leaves a half-written
+Both are written atomically (mvt_jax.files), so a crash never leaves a half-written
 dataset that looks complete; the checksum is verified on load.
 """
 
@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from mvt_jax import files
 
 
 def checksum(arrays: Mapping[str, np.ndarray]) -> str:
@@ -26,15 +27,6 @@ def checksum(arrays: Mapping[str, np.ndarray]) -> str:
     return digest.hexdigest()
 
 
-def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def save(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> dict:
     """Writes PATH.npz and PATH.json; returns the metadata written (meta plus checksum)."""
     path = Path(path).with_suffix("")
@@ -42,8 +34,8 @@ def save(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, 
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     meta = dict(meta, checksum=checksum(arrays))
     npz, side = path.with_suffix(".npz"), path.with_suffix(".json")
-    _atomic_write(npz, lambda f: np.savez(f, **arrays))
-    _atomic_write(side, lambda f: f.write(json.dumps(meta, indent=2).encode()))
+    files.atomic_write(npz, lambda f: np.savez(f, **arrays))
+    files.write_json(side, meta)
     return meta
 
 

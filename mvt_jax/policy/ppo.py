@@ -32,7 +32,7 @@ from brax.training.agents.ppo import optimizer as ppo_optimizer
 from brax.training.agents.ppo import train as ppo_train
 from tqdm import tqdm
 
-from mvt_jax import compat
+from mvt_jax import compat, files
 from mvt_jax import config as config_lib
 from mvt_jax.config import require
 from mvt_jax.policy.observation import OBSERVATIONS
@@ -391,7 +391,7 @@ def save_policy(folder: Path, cfg: PPOConfig, env, params, extra: dict) -> None:
         "action_size": env.action_size,
         **extra,
     }
-    (folder / "policy.json").write_text(json.dumps(meta, indent=2))
+    files.write_json(folder / "policy.json", meta)  # last: it marks the policy finished
 
 
 def load_policy(folder: Path, deterministic: bool = True, checkpoint: Path | None = None):

@@ -1,0 +1,44 @@
+"""Writing a run's files so that a crash never leaves a half-written one.
+
+Resuming trusts what is on disk: a checkpoint counts as finished when its metadata file exists,
+a stage's results are reused when its JSON parses. So every such file is written to a temporary
+file in the same folder and renamed over the target (`os.replace` is atomic on POSIX): a reader
+sees the old file or the whole new one, never a truncated one. The temporary name is unique, so
+two processes sharing a run folder (benchmarks/group_study_gpu.sh) do not write into each other's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+
+def atomic_write(path: str | Path, write: Callable[[IO[bytes]], Any]) -> None:
+    """Calls write(binary file) on a temporary file beside `path`, then renames it to `path`.
+
+    If `write` raises, `path` keeps its previous content (or stays absent) and the temporary
+    file is removed.
+    """
+    path = Path(path)
+    descriptor, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(descriptor, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_text(path: str | Path, text: str) -> None:
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def write_json(path: str | Path, value: Any, indent: int | None = 2) -> None:
+    write_text(path, json.dumps(value, indent=indent))

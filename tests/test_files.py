@@ -1,0 +1,41 @@
+"""Atomic writes: a reader finds the old file or the whole new one, never a torn one."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mvt_jax import files
+
+
+def test_a_write_that_fails_midway_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "model.json"
+    files.write_json(path, {"epoch": 1})
+
+    def torn(f):
+        f.write(b'{"epoch": 2, "tr')
+        raise KeyboardInterrupt  # the process killed mid-write
+
+    with pytest.raises(KeyboardInterrupt):
+        files.atomic_write(path, torn)
+    assert json.loads(path.read_text()) == {"epoch": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["model.json"]
+
+
+def test_a_failed_first_write_leaves_nothing_and_a_good_one_replaces_the_file(tmp_path):
+    path = tmp_path / "eval.json"
+
+    def full_disk(f):
+        f.write(b"{")
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError):
+        files.atomic_write(path, full_disk)
+    assert not list(tmp_path.iterdir())
+    files.write_json(path, {"rows": [1]})
+    files.write_json(path, {"rows": [1, 2]})
+    assert json.loads(path.read_text()) == {"rows": [1, 2]}
+    files.write_text(tmp_path / "report.md", "# run\n")
+    assert (tmp_path / "report.md").read_text() == "# run\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json", "report.md"]
