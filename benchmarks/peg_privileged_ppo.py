@@ -19,7 +19,6 @@ that std per axis, so the run says how well a latent must know the hole for PPO 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -31,7 +30,7 @@ from brax.envs.base import State, Wrapper
 from timing import Results, header
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
-from mvt_jax import peg_pipeline
+from mvt_jax import files, peg_pipeline
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation
 
@@ -108,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                 "eval_reward": r.get(ppo.EVAL_REWARD),
                 "train_reward": r.get(ppo.TRAINING_REWARD),
             }
-            for r in map(json.loads, (Path(folder) / "progress.jsonl").read_text().splitlines())
+            for r in files.read_jsonl(Path(folder) / "progress.jsonl")
             if ppo.EVAL_REWARD in r or ppo.TRAINING_REWARD in r
         ]
         act = ppo.load_policy(policy_dir)[0]

@@ -15,7 +15,6 @@ then ignores it.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ import timing
 from group_env_throughput import latent_env
 
 from envs.group_orientation import GroupConfig, GroupOrientation
+from mvt_jax import files
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation
 
@@ -53,7 +53,7 @@ def measure(kind: str, args) -> dict:
         start = time.perf_counter()
         ppo.train(policy_env(kind, args.image_size), cfg, Path(folder), desc=f"ppo-{kind}")
         wall = time.perf_counter() - start
-        records = [json.loads(line) for line in open(Path(folder) / "progress.jsonl")]
+        records = files.read_jsonl(Path(folder) / "progress.jsonl")
     epochs = [r for r in records if "training/sps" in r]
     if len(epochs) != 2:
         raise RuntimeError(f"expected 2 training epochs, brax reported {len(epochs)}")

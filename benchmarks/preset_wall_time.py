@@ -30,6 +30,8 @@ from pathlib import Path
 
 from timing import Results, header
 
+from mvt_jax import files
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -43,8 +45,7 @@ def scores(run_dir: Path) -> dict[str, float]:
 def stage_seconds(run_dir: Path) -> dict[str, float]:
     """The run's own per-stage timing record (train.py logs one at the end of every call)."""
     timing = {}
-    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
-        record = json.loads(line)
+    for record in files.read_jsonl(run_dir / "metrics.jsonl"):
         if record.get("stage") == "timing":
             timing = {k: v for k, v in record.items() if k.startswith("seconds/")}
     return timing

@@ -5,6 +5,8 @@ a stage's results are reused when its JSON parses. So every such file is written
 file in the same folder and renamed over the target (`os.replace` is atomic on POSIX): a reader
 sees the old file or the whole new one, never a truncated one. The temporary name is unique, so
 two processes sharing a run folder (benchmarks/group_study_gpu.sh) do not write into each other's.
+Logs (metrics.jsonl, progress.jsonl) are appended to instead, one JSON record per line: a process
+killed mid-line leaves a torn last line, which the next append starts after and the reader skips.
 """
 
 from __future__ import annotations
@@ -42,3 +44,26 @@ def write_text(path: str | Path, text: str) -> None:
 
 def write_json(path: str | Path, value: Any, indent: int | None = 2) -> None:
     write_text(path, json.dumps(value, indent=indent))
+
+
+def append_jsonl(path: str | Path, record: Any) -> None:
+    """Appends one JSON record as a line; a torn last line (a killed writer) is ended first, so
+    it does not swallow this record."""
+    line = (json.dumps(record) + "\n").encode()
+    with open(path, "a+b") as f:
+        if f.seek(0, os.SEEK_END) > 0:
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":
+                line = b"\n" + line
+        f.write(line)  # "a" mode: at the end, whatever the position
+
+
+def read_jsonl(path: str | Path) -> list[Any]:
+    """The records of a JSON-lines log, skipping lines that do not parse (torn by a crash)."""
+    records = []
+    for line in Path(path).read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records

@@ -15,6 +15,7 @@ parameters of the best validation loss are kept as an orbax checkpoint with a JS
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Callable
@@ -419,13 +420,8 @@ def main(argv: list[str] | None = None) -> int:
     folder.mkdir(parents=True, exist_ok=True)
     files.write_json(folder / "config.json", config_lib.to_dict(run))
     data = collect(PegInsertion(run.env), run.data, seed=run.representation.seed)
-    with (folder / "metrics.jsonl").open("a") as metrics:
-
-        def log(record):
-            metrics.write(json.dumps(record) + "\n")
-            metrics.flush()
-
-        _, history = train(data, run.representation, folder / "checkpoint", log=log)
+    log = functools.partial(files.append_jsonl, folder / "metrics.jsonl")
+    _, history = train(data, run.representation, folder / "checkpoint", log=log)
     best = min(history, key=lambda r: r["val/loss"])
     keys = (
         "val/contact_auroc",

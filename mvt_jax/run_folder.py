@@ -77,8 +77,7 @@ atexit.register(close_tensorboard)
 def log_metrics(folder: Path, record: dict) -> None:
     """Appends the record to folder/metrics.jsonl and its numbers to TensorBoard (folder/tb):
     tags are <model or policy or stage>/<key>, x is the record's step (PPO) or epoch (study)."""
-    with open(folder / "metrics.jsonl", "a") as f:
-        f.write(json.dumps(record) + "\n")
+    files.append_jsonl(folder / "metrics.jsonl", record)
     writer = _TENSORBOARD.get(folder)
     if writer is None:
         # tensorboardX names the file by the second and host only, and creates the folder

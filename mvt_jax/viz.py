@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -11,6 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402  (matplotlib's own dependency)
+
+from mvt_jax import files  # noqa: E402
 
 
 def dataset_figure(
@@ -109,7 +110,7 @@ def ppo_curve(progress: Path, path: Path, series: dict[str, str]) -> Path | None
     (mvt_jax.policy.ppo.REWARD_CURVES) that the run recorded."""
     if not Path(progress).exists():
         return None
-    records = [json.loads(line) for line in Path(progress).read_text().splitlines() if line]
+    records = files.read_jsonl(progress)
     curves = {}
     for label, key in series.items():
         points = sorted((r["step"], r[key]) for r in records if key in r)

@@ -1,4 +1,5 @@
-"""Atomic writes: a reader finds the old file or the whole new one, never a torn one."""
+"""Atomic writes (a reader finds the old file or the whole new one) and logs that survive a
+writer killed mid-line."""
 
 from __future__ import annotations
 
@@ -39,3 +40,13 @@ def test_a_failed_first_write_leaves_nothing_and_a_good_one_replaces_the_file(tm
     files.write_text(tmp_path / "report.md", "# run\n")
     assert (tmp_path / "report.md").read_text() == "# run\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json", "report.md"]
+
+
+def test_a_log_torn_by_a_killed_writer_keeps_every_whole_record(tmp_path):
+    path = tmp_path / "progress.jsonl"
+    files.append_jsonl(path, {"step": 1})
+    with open(path, "a") as f:
+        f.write('{"step": 2, "eval/episode_rew')  # the process killed mid-line
+    files.append_jsonl(path, {"step": 3})  # the resumed run's first record
+    assert files.read_jsonl(path) == [{"step": 1}, {"step": 3}]
+    assert path.read_text().splitlines()[2] == '{"step": 3}'

@@ -215,8 +215,7 @@ def eval_rewards(folder: Path) -> dict[int, float]:
     """
     progress = Path(folder) / "progress.jsonl"
     rewards = {}
-    for line in progress.read_text().splitlines() if progress.exists() else []:
-        record = json.loads(line)
+    for record in files.read_jsonl(progress) if progress.exists() else []:
         if EVAL_REWARD in record:
             rewards[record["step"]] = record[EVAL_REWARD]
     return rewards
@@ -279,8 +278,7 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
                 "seconds": time.perf_counter() - clock["start"],
                 **{k: float(v) for k, v in metrics.items() if np.ndim(v) == 0},
             }
-            with open(folder / "progress.jsonl", "a") as f:
-                f.write(json.dumps(record) + "\n")
+            files.append_jsonl(folder / "progress.jsonl", record)
             log(record)
             bar.update(max(0, total - clock["last"]))
             clock["last"] = max(total, clock["last"])
