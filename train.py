@@ -13,6 +13,7 @@ Examples:
 
 from __future__ import annotations
 
+import shlex
 import sys
 import time
 
@@ -33,7 +34,17 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    pipeline.train(cfg, folder, stop_after=args.rest.stop_after, models=models)
+    try:
+        pipeline.train(cfg, folder, stop_after=args.rest.stop_after, models=models)
+    except KeyboardInterrupt:
+        given = sys.argv[1:] if argv is None else list(argv)
+        again = given if cfg.run_dir else [*given, f"--config.run_dir={folder}"]
+        print(
+            f"\n[train] interrupted: finished stages and checkpoints are kept in {folder}; "
+            f"resume with\n  python train.py {shlex.join(again)}",
+            file=sys.stderr,
+        )
+        return 130  # the shell's code for a process ended by Ctrl-C
     print(f"[train] {time.perf_counter() - STARTED:.1f} s since the process started")
     return 0
 

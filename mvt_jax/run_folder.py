@@ -35,12 +35,22 @@ def open_run(cfg) -> Path:
     belong to this config. The one exception is a list field the config class names in
     GROWABLE (the peg task's `representations`) gaining entries: each entry has its own
     folder, so the finished ones stay valid and only the new ones are trained.
+
+    config.json records the folder as run_dir, but where the folder is is not a setting: a run
+    named runs/<task>-<date>-<id> by default resumes with --config.run_dir=that folder, and a
+    moved folder resumes from its new place.
     """
     folder = run_folder(cfg)
     path = folder / "config.json"
-    saved = config_lib.to_dict(cfg)
+    saved = dict(config_lib.to_dict(cfg), run_dir=str(folder))
     if path.exists():
         before = config_lib.as_current(type(cfg), json.loads(path.read_text()))
+        if before is None:
+            raise ValueError(
+                f"{path} holds a different config, with fields this version does not have; "
+                "choose another --config.run_dir"
+            )
+        before["run_dir"] = saved["run_dir"]
         growable = getattr(type(cfg), "GROWABLE", ())
         for name in growable:  # entries may be added, never removed
             if set(before.get(name, ())) <= set(saved.get(name, ())):
@@ -48,12 +58,24 @@ def open_run(cfg) -> Path:
         if before != saved:
             grow = f" (only {', '.join(growable)} may gain entries)" if growable else ""
             raise ValueError(
-                f"{path} holds a different config; resume with the same settings{grow} or "
-                "choose another --config.run_dir"
+                f"{path} holds a different config ({'; '.join(_differences(before, saved))}); "
+                f"resume with the same settings{grow} or choose another --config.run_dir"
             )
     folder.mkdir(parents=True, exist_ok=True)
     files.write_json(path, saved)
     return folder
+
+
+def _differences(there: dict, here: dict, prefix: str = "") -> list[str]:
+    """'key: saved -> now' for every dotted key whose value differs between two to_dict configs."""
+    lines = []
+    for key in sorted(set(there) | set(here)):
+        old, new = there.get(key), here.get(key)
+        if isinstance(old, dict) and isinstance(new, dict):
+            lines += _differences(old, new, f"{prefix}{key}.")
+        elif old != new:
+            lines.append(f"{prefix}{key}: {old!r} there, {new!r} now")
+    return lines
 
 
 # One TensorBoard writer per run folder, open for the process. tensorboardX queues events for a

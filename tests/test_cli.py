@@ -75,6 +75,27 @@ def test_train_stops_after_collect_and_checks_models(tmp_path, capsys):
     assert "not in study.models" in capsys.readouterr().err
 
 
+def test_an_interrupted_train_prints_the_command_that_resumes_its_folder(
+    tmp_path, monkeypatch, capsys
+):
+    monkeypatch.chdir(tmp_path)  # the run folder's default place is ./runs/
+    opened = []
+
+    def interrupted(cfg, folder, **kwargs):
+        opened.append(folder)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "train", interrupted)
+    assert train_cli.main(["--preset", "cpu-smoke", "--config.seed", "5"]) == 130
+    err = capsys.readouterr().err
+    assert f"kept in {opened[0]}" in err
+    command = err.split("resume with")[1].split()
+    assert command[:2] == ["python", "train.py"]
+    # The printed arguments reopen the same folder with the same config.
+    assert train_cli.main(command[2:]) == 130
+    assert opened[1] == opened[0] and "different config" not in capsys.readouterr().err
+
+
 def test_train_rejects_bad_config_before_running(capsys):
     assert train_cli.main(["--preset", "cpu-smoke", "--config.env.num_people=0"]) == 2
     assert "num_people" in capsys.readouterr().err

@@ -25,9 +25,16 @@ def test_a_folder_from_before_a_new_config_field_reopens_but_other_settings_do_n
     assert open_run(cfg) == tmp_path / "run"
     assert json.loads(path.read_text())["ppo"]["max_grad_norm"] == 0.0  # rewritten in full
 
-    for change in ({"seed": 7}, {"removed_field": 1}):
+    # Moved: the folder, not its recorded run_dir, is where the run lives.
+    moved = tmp_path / "moved"
+    path.parent.rename(moved)
+    assert open_run(dataclasses.replace(cfg, run_dir=str(moved))) == moved
+    assert json.loads((moved / "config.json").read_text())["run_dir"] == str(moved)
+    moved.rename(path.parent)
+
+    for change, why in (({"seed": 7}, "seed: 7 there, 0 now"), ({"removed_field": 1}, "fields")):
         path.write_text(json.dumps({**saved, **change}))
-        with pytest.raises(ValueError, match="different config"):
+        with pytest.raises(ValueError, match=f"different config.*{why}"):
             open_run(cfg)
 
 
