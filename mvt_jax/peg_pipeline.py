@@ -87,6 +87,7 @@ PAPER_SUCCESS = {
     "episode_contrast": NOT_IN_PAPERS,
 }
 PEG_POLICIES = ("latent", "privileged")
+INSERTION_FIGURE = "insertion_success.png"  # share of episodes inserted against control step
 STAGES = ("collect", "pretrain", "ppo", "evaluate")
 
 
@@ -448,9 +449,10 @@ def policy_ppo_config(cfg: PegTrainConfig, name: str) -> ppo.PPOConfig:
 def success_rates(
     env: PegInsertion, policies: dict[str, evaluate.StateAct], episodes: int, steps: int, seed: int
 ) -> dict[str, dict]:
-    """{policy: {success_at_end, ever_inserted, median_first_success_step}} over `episodes`
-    episodes of `steps` control steps each; every policy meets the same worlds (same keys), all
-    in one compiled program (evaluate.policy_rollouts)."""
+    """{policy: {success_at_end, ever_inserted, median_first_success_step, inserted_by_step}}
+    over `episodes` episodes of `steps` control steps each (inserted_by_step: the share of
+    episodes whose peg is in after each step); every policy meets the same worlds (same keys),
+    all in one compiled program (evaluate.policy_rollouts)."""
     names = list(policies)
     success = evaluate.policy_rollouts(
         env,
@@ -469,6 +471,7 @@ def success_rates(
             "success_at_end": float(d[:, -1].mean()),
             "ever_inserted": float(ever.mean()),
             "median_first_success_step": float(np.median(first)) if ever.any() else None,
+            "inserted_by_step": [round(float(v), 6) for v in d.mean(0)],
         }
     return rates
 
@@ -529,6 +532,9 @@ def stage_evaluate(
             return saved["rows"]
     rows = score_run(cfg, folder, policies, eval_cfg)
     if eval_cfg == cfg.eval:
+        viz.success_curves(
+            rows, folder / "figures" / INSERTION_FIGURE, f"{eval_cfg.episodes} episodes"
+        )
         files.write_json(path, {"eval": config_lib.to_dict(eval_cfg), "rows": rows})
         success = {f"eval/{r['policy']}/success": r["success_at_end"] for r in rows}
         log_metrics(folder, {"stage": "eval", **success})
@@ -666,6 +672,11 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
         + "\n".join(f"- {line}" for line in summary.splitlines())
         + "\n\n"
         + tables
+        + (
+            f"\n![insertion](figures/{INSERTION_FIGURE})\n"
+            if rows and "inserted_by_step" in rows[0]
+            else ""
+        )
         + "\n"
         + timing,
     )

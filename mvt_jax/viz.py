@@ -95,6 +95,28 @@ def metric_panels(
     return path
 
 
+def success_curves(rows: list[dict], path: Path, title: str = "") -> Path | None:
+    """Share of episodes with the peg inserted against control step, one line per policy (rows
+    of peg_pipeline.success_rates with `inserted_by_step`; None if no row has it)."""
+    rows = [r for r in rows if r.get("inserted_by_step")]
+    if not rows:
+        return None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for r in rows:
+        curve = r["inserted_by_step"]
+        ax.plot(np.arange(1, len(curve) + 1), curve, label=r["policy"])
+    ax.set_xlabel("control step")
+    ax.set_ylabel("share inserted")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
 def save_gif(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 4) -> Path:
     """Float frames [T, H, W, 3] in [0, 1] -> an animated GIF, each pixel a scale x scale block."""
     path.parent.mkdir(parents=True, exist_ok=True)

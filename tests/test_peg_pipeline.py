@@ -43,14 +43,20 @@ def test_train_writes_a_complete_peg_run_folder(peg_run):
         "figures/full.png",
         "ppo/ppo-latent-full/policy/policy.json",
         "eval.json",
+        "figures/insertion_success.png",
     ):
         assert (run / name).exists(), name
     rows = {r["policy"]: r for r in json.loads((run / "eval.json").read_text())["rows"]}
     assert set(rows) == {"heuristic", "random", "ppo-latent-full"}
+    steps = pipeline.load_run(run)[0].eval.steps
     for row in rows.values():
         assert 0.0 <= row["success_at_end"] <= row["ever_inserted"] <= 1.0
+        curve = row["inserted_by_step"]  # what figures/insertion_success.png draws
+        assert len(curve) == steps and curve[-1] == pytest.approx(row["success_at_end"])
+        assert max(curve) <= row["ever_inserted"]
     report = (run / "report.md").read_text()
     assert "| full |" in report and "| ppo-latent-full |" in report
+    assert "figures/insertion_success.png" in report
     stages = {json.loads(line).get("stage") for line in open(run / "metrics.jsonl")}
     assert {"collect", "ppo", "eval"} <= stages
 
