@@ -120,14 +120,26 @@ def rollout_frames(env: Env, act: Callable, rng: jax.Array, steps: int) -> np.nd
     return np.asarray(run(k_reset, k_policy))
 
 
+def step_rewards(
+    env: Env, policies: Mapping[str, Policy], cfg: EvalConfig, seed: int
+) -> dict[str, np.ndarray]:
+    """Reward [runs, steps] of each policy at every step, all on the same worlds and
+    conversations (same reset keys), in one compiled program (policy_rollouts)."""
+    acts = [_on_observation(p) for p in policies.values()]
+    rewards = policy_rollouts(env, acts, jax.random.PRNGKey(seed), cfg.runs, cfg.steps, _reward)
+    return dict(zip(policies, rewards, strict=True))
+
+
 def score_policies(
     env: Env, policies: Mapping[str, Policy], cfg: EvalConfig, seed: int
 ) -> dict[str, np.ndarray]:
-    """Cumulative rewards [runs] of each policy, all on the same worlds and conversations (same
-    reset keys), in one compiled program (policy_rollouts)."""
-    acts = [_on_observation(p) for p in policies.values()]
-    rewards = policy_rollouts(env, acts, jax.random.PRNGKey(seed), cfg.runs, cfg.steps, _reward)
-    return dict(zip(policies, rewards.sum(-1), strict=True))
+    """Cumulative rewards [runs] of each policy (step_rewards summed over each run)."""
+    return {name: r.sum(-1) for name, r in step_rewards(env, policies, cfg, seed).items()}
+
+
+def mean_cumulative_reward(rewards: np.ndarray) -> list[float]:
+    """The runs' mean cumulative reward after each step, from step_rewards' [runs, steps]."""
+    return [round(float(v), 3) for v in np.cumsum(rewards, -1).mean(0)]
 
 
 def score_table(returns: Mapping[str, np.ndarray], reference: str = "perfect") -> list[dict]:

@@ -532,9 +532,9 @@ def stage_evaluate(
             return saved["rows"]
     rows = score_run(cfg, folder, policies, eval_cfg)
     if eval_cfg == cfg.eval:
-        viz.success_curves(
-            rows, folder / "figures" / INSERTION_FIGURE, f"{eval_cfg.episodes} episodes"
-        )
+        title = f"{eval_cfg.episodes} episodes"
+        figure = folder / "figures" / INSERTION_FIGURE
+        viz.step_curves(rows, "inserted_by_step", "share inserted", figure, title, share=True)
         files.write_json(path, {"eval": config_lib.to_dict(eval_cfg), "rows": rows})
         success = {f"eval/{r['policy']}/success": r["success_at_end"] for r in rows}
         log_metrics(folder, {"stage": "eval", **success})

@@ -353,9 +353,10 @@ def score_run(
     worlds (same seed), with each trained policy's training time."""
     env = env or GroupOrientation(cfg.env)
     scored = scored or run_policies(cfg, env, checkpoints, policies)
-    returns = evaluate.score_policies(env, scored, eval_cfg or cfg.eval, cfg.seed)
-    rows = evaluate.score_table(returns)
+    rewards = evaluate.step_rewards(env, scored, eval_cfg or cfg.eval, cfg.seed)
+    rows = evaluate.score_table({name: r.sum(-1) for name, r in rewards.items()})
     for row in rows:
+        row["cumulative_by_step"] = evaluate.mean_cumulative_reward(rewards[row["policy"]])
         meta_path = checkpoints.get(row["policy"], Path("-")) / "model.json"
         if meta_path.exists():
             meta = json.loads(meta_path.read_text())
@@ -380,6 +381,9 @@ def stage_evaluate(
             print(f"[eval] reusing {path}")
             return rows
     rows = score_run(cfg, checkpoints, policies)
+    title = f"mean of {cfg.eval.runs} runs"
+    figure = folder / "figures" / REWARD_FIGURE
+    viz.step_curves(rows, "cumulative_by_step", "cumulative reward", figure, title)
     files.write_json(path, {"runs": cfg.eval.runs, "steps": cfg.eval.steps, "rows": rows})
     log_metrics(
         folder, {"stage": "eval", **{f"eval/{r['policy']}/median": r["median"] for r in rows}}
@@ -407,6 +411,11 @@ def load_run(folder: Path):
 
 
 STAGES = ("collect", "pretrain", "ppo", "evaluate")
+REWARD_FIGURE = "cumulative_reward.png"  # each policy's cumulative reward against step
+
+
+def _has_curves(rows: list[dict]) -> bool:
+    return bool(rows) and "cumulative_by_step" in rows[0]  # not in an eval.json from before
 
 
 def check_models(cfg, models: tuple[str, ...] | None) -> None:
@@ -473,6 +482,7 @@ def train(
         + f"\n\n![dataset]({figure.relative_to(folder)})\n\n"
         + f"## Closed-loop scores ({cfg.eval.runs} runs x {cfg.eval.steps} steps)\n\n"
         + evaluate.markdown_table(rows)
+        + (f"\n\n![cumulative reward](figures/{REWARD_FIGURE})" if _has_curves(rows) else "")
         + "\n\n"
         + timing,
     )

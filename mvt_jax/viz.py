@@ -95,20 +95,24 @@ def metric_panels(
     return path
 
 
-def success_curves(rows: list[dict], path: Path, title: str = "") -> Path | None:
-    """Share of episodes with the peg inserted against control step, one line per policy (rows
-    of peg_pipeline.success_rates with `inserted_by_step`; None if no row has it)."""
-    rows = [r for r in rows if r.get("inserted_by_step")]
+def step_curves(
+    rows: list[dict], key: str, ylabel: str, path: Path, title: str = "", share: bool = False
+) -> Path | None:
+    """row[key] (one value per step of an evaluation) against the step, one line per policy
+    (row["policy"]): the peg task's share inserted, the group task's cumulative reward. Rows
+    without `key` (an eval.json from before it) are skipped; None if none has it. `share`: the
+    y axis is [0, 1]."""
+    rows = [r for r in rows if r.get(key)]
     if not rows:
         return None
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(5, 3.2))
     for r in rows:
-        curve = r["inserted_by_step"]
-        ax.plot(np.arange(1, len(curve) + 1), curve, label=r["policy"])
-    ax.set_xlabel("control step")
-    ax.set_ylabel("share inserted")
-    ax.set_ylim(-0.02, 1.02)
+        ax.plot(np.arange(1, len(r[key]) + 1), r[key], label=r["policy"])
+    ax.set_xlabel("step")
+    ax.set_ylabel(ylabel)
+    if share:
+        ax.set_ylim(-0.02, 1.02)
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()

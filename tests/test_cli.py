@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+import pytest
+
 import eval as eval_cli
 import train as train_cli
 from mvt_jax import pipeline
@@ -35,13 +38,18 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
         "ppo/latent/policy/policy.json",
         "figures/ppo-latent.png",
         "eval.json",
+        "figures/cumulative_reward.png",
     ):
         assert (run / name).exists(), name
     assert json.loads((run / "config.json").read_text())["seed"] == 3
     rows = {r["policy"]: r for r in json.loads((run / "eval.json").read_text())["rows"]}
     assert set(rows) == {"perfect", "random", "vae1", "cnn", "ppo-latent"}
+    for row in rows.values():  # the figure's curves end at the runs' mean cumulative reward
+        assert len(row["cumulative_by_step"]) == SMOKE_EVAL.steps
+        assert row["cumulative_by_step"][-1] == pytest.approx(np.mean(row["runs"]), abs=2e-3)
     report = (run / "report.md").read_text()
     assert "| cnn |" in report and "| ppo | " in report  # the scores and where the time went
+    assert "figures/cumulative_reward.png" in report
     # A second run on the same folder reuses every finished stage.
     assert train_cli.main(argv) == 0
     out = capsys.readouterr().out
