@@ -672,12 +672,8 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
         + "\n".join(f"- {line}" for line in summary.splitlines())
         + "\n\n"
         + tables
-        + (
-            f"\n![insertion](figures/{INSERTION_FIGURE})\n"
-            if rows and "inserted_by_step" in rows[0]
-            else ""
-        )
         + "\n"
+        + viz.figure_link(folder, INSERTION_FIGURE, "insertion")
         + timing,
     )
     print(f"wrote {report}")

@@ -414,10 +414,6 @@ STAGES = ("collect", "pretrain", "ppo", "evaluate")
 REWARD_FIGURE = "cumulative_reward.png"  # each policy's cumulative reward against step
 
 
-def _has_curves(rows: list[dict]) -> bool:
-    return bool(rows) and "cumulative_by_step" in rows[0]  # not in an eval.json from before
-
-
 def check_models(cfg, models: tuple[str, ...] | None) -> None:
     """ValueError unless every name in `models` is one of cfg.study.models."""
     if isinstance(cfg, peg_pipeline.PegTrainConfig):
@@ -482,8 +478,8 @@ def train(
         + f"\n\n![dataset]({figure.relative_to(folder)})\n\n"
         + f"## Closed-loop scores ({cfg.eval.runs} runs x {cfg.eval.steps} steps)\n\n"
         + evaluate.markdown_table(rows)
-        + (f"\n\n![cumulative reward](figures/{REWARD_FIGURE})" if _has_curves(rows) else "")
         + "\n\n"
+        + viz.figure_link(folder, REWARD_FIGURE, "cumulative reward")
         + timing,
     )
     print(f"wrote {report}")

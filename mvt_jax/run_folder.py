@@ -67,7 +67,8 @@ def open_run(cfg) -> Path:
 
 
 def _differences(there: dict, here: dict, prefix: str = "") -> list[str]:
-    """'key: saved -> now' for every dotted key whose value differs between two to_dict configs."""
+    """'key: <saved> there, <now> now' for every dotted key whose value differs between two
+    to_dict configs."""
     lines = []
     for key in sorted(set(there) | set(here)):
         old, new = there.get(key), here.get(key)

@@ -121,6 +121,13 @@ def step_curves(
     return path
 
 
+def figure_link(folder: Path, name: str, alt: str) -> str:
+    """A report.md paragraph (image, blank line) showing folder/figures/name, or "" when that
+    figure was not drawn (e.g. an evaluation reused from an eval.json older than the figure)."""
+    drawn = (Path(folder) / "figures" / name).exists()
+    return f"![{alt}](figures/{name})\n\n" if drawn else ""
+
+
 def save_gif(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 4) -> Path:
     """Float frames [T, H, W, 3] in [0, 1] -> an animated GIF, each pixel a scale x scale block."""
     path.parent.mkdir(parents=True, exist_ok=True)
