@@ -68,3 +68,16 @@ def read_jsonl(path: str | Path) -> list[Any]:
         except json.JSONDecodeError:
             continue
     return records
+
+
+def keep_jsonl(path: str | Path, keep: Callable[[Any], bool]) -> int:
+    """Rewrites a JSON-lines log (atomically) with only the records `keep` accepts; returns how
+    many it dropped (torn lines included). A missing log is left missing."""
+    path = Path(path)
+    if not path.exists():
+        return 0
+    lines = path.read_text().splitlines()
+    kept = [record for record in read_jsonl(path) if keep(record)]
+    if len(kept) < len(lines):
+        write_text(path, "".join(json.dumps(record) + "\n" for record in kept))
+    return len(lines) - len(kept)

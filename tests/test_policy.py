@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from target_env import TINY, TargetEnv
 
-from mvt_jax import compat, group_study, pretrain
+from mvt_jax import compat, files, group_study, pretrain
 from mvt_jax.data.group import to_uint8
 from mvt_jax.models.conv_vae import VAE
 from mvt_jax.policy import ppo
@@ -180,8 +180,21 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(trained, tmp_path):
     # Asking for 2 more iterations than were done: only those are trained.
     more = ppo.steps_per_iteration(TINY) * 2
     cfg = dataclasses.replace(TINY, num_timesteps=step + more, num_evals=2)
+    # The killed run's log: what the checkpoint holds, then its evaluation of the checkpoint and
+    # training past it (redone now), ending in a torn line.
+    held = [r for r in files.read_jsonl(folder / "progress.jsonl") if r["step"] <= step]
+    held = [r for r in held if not (r["step"] == step and "eval/episode_reward" in r)]
+    stale = [{"step": step, "eval/episode_reward": 99.0}, {"step": step + 1, "stale": True}]
+    log = "".join(json.dumps(r) + "\n" for r in held + stale) + '{"step": 9'
+    (tmp_path / "progress.jsonl").write_text(log)
     records = []
     ppo.train(TargetEnv(), cfg, tmp_path, seed=0, log=records.append)
+    # Its log is what the checkpoint held, then this run's records.
+    assert files.read_jsonl(tmp_path / "progress.jsonl") == held + records
+    # whose clock goes on from the time the checkpoint's steps took.
+    assert records[0]["seconds"] > max(r["seconds"] for r in held)
+    policy = json.loads((tmp_path / "policy" / "policy.json").read_text())
+    assert policy["train_seconds"] > records[-1]["seconds"]
     records = evaluations(records)
     assert records[0]["step"] == step  # starts where the checkpoint left off
     assert records[0]["eval/episode_reward"] > -2.0  # with the trained policy

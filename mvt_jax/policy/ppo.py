@@ -265,8 +265,24 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
                 out, folder, cfg, env, params, {"train_seconds": None, "from": str(restore)}
             )
             return out
+    # A killed run logged past its last checkpoint: training this run redoes, whose records
+    # would zigzag the reward curve beside the redone ones; and the resumed run evaluates its
+    # checkpoint again. Kept: what the checkpoint holds (no checkpoint: nothing).
+    log_path = folder / "progress.jsonl"
+    dropped = files.keep_jsonl(
+        log_path,
+        lambda r: (
+            r.get("step", 0) < done_steps or (r.get("step") == done_steps and EVAL_REWARD not in r)
+        ),
+    )
+    if dropped:
+        print(f"[ppo] dropped {dropped} progress records past the checkpoint of step {done_steps}")
+    # The time the checkpoint's steps took: a resumed run's clock (its records' seconds, its
+    # train_seconds) goes on from there instead of counting only the steps after the kill.
+    held = files.read_jsonl(log_path) if done_steps and log_path.exists() else []
+    start = time.perf_counter() - max((r.get("seconds", 0.0) for r in held), default=0.0)
     bar = tqdm(total=cfg.num_timesteps, initial=done_steps, desc=desc, unit="step")
-    clock = {"start": time.perf_counter(), "last": done_steps}
+    clock = {"start": start, "last": done_steps}
 
     lock = threading.Lock()  # brax reports training episodes from its callback threads
 
@@ -278,7 +294,7 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
                 "seconds": time.perf_counter() - clock["start"],
                 **{k: float(v) for k, v in metrics.items() if np.ndim(v) == 0},
             }
-            files.append_jsonl(folder / "progress.jsonl", record)
+            files.append_jsonl(log_path, record)
             log(record)
             bar.update(max(0, total - clock["last"]))
             clock["last"] = max(total, clock["last"])
@@ -287,7 +303,6 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
                     bar.set_postfix_str(f"{name} reward {record[key]:.1f}")
 
     folder.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
     while done_steps < cfg.num_timesteps:
         target, learning_rate = phase(cfg, done_steps)
         if done_steps:
