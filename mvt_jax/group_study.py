@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 
 import jax
@@ -25,6 +24,7 @@ from mvt_jax import augment, files, losses, pretrain
 from mvt_jax import config as config_lib
 from mvt_jax.config import require
 from mvt_jax.data.group import to_uint8
+from mvt_jax.epoch_checkpoint import EpochCheckpoint
 from mvt_jax.models.cnn import CNNPolicy, ConvConfig
 from mvt_jax.models.conv_vae import VAE, VAEConfig
 
@@ -201,7 +201,8 @@ def save_checkpoint(
     history: list[dict] | None = None,
 ):
     """Writes folder/params (orbax), folder/history.json (if given) and, last, folder/model.json:
-    what load_checkpoint rebuilds, and what marks the checkpoint finished for a resumed run."""
+    what load_checkpoint rebuilds, and what marks the checkpoint finished for a resumed run;
+    then deletes the training's mid-training save (EpochCheckpoint.of_model)."""
     folder = Path(folder).resolve()
     folder.mkdir(parents=True, exist_ok=True)
     pretrain.save_params(folder / "params", params)
@@ -209,6 +210,7 @@ def save_checkpoint(
         files.write_json(folder / "history.json", history, indent=None)
     meta = {"model": name, "image_shape": list(image_shape), "study": config_lib.to_dict(cfg)}
     files.write_json(folder / "model.json", dict(meta, **extra))
+    EpochCheckpoint.of_model(folder).clear()  # the training it would resume is saved
 
 
 def load_checkpoint(folder: str | Path):
@@ -250,8 +252,10 @@ def checkpoint_policy(folder: str | Path):
 IMAGE_BRANCH = "image_branch"  # checkpoint of the image phase that vae2 and vae3 share
 
 
-def _fit_logged(name, params, model, phase_list, cfg, data, split, seed, log):
-    start = time.perf_counter()
+def _fit_logged(name, params, model, phase_list, cfg, data, split, seed, log, out: Path):
+    """(params, history, seconds) of pretrain.fit, resumable from out's mid-training save (which
+    save_checkpoint deletes)."""
+    partial = EpochCheckpoint.of_model(out)
     params, history = pretrain.fit(
         params,
         terms_fn(model, cfg.action_loss, cfg.kl_free_nats),
@@ -266,8 +270,9 @@ def _fit_logged(name, params, model, phase_list, cfg, data, split, seed, log):
         log=lambda record: log(dict(record, stage="pretrain", model=name)),
         desc=name,
         augment=augment.dihedral if cfg.augment == "dihedral" else None,
+        checkpoint=partial,
     )
-    return params, history, time.perf_counter() - start
+    return params, history, partial.elapsed()
 
 
 def _image_branch(folder: Path, cfg, image_shape, data, split, seed, log):
@@ -285,7 +290,7 @@ def _image_branch(folder: Path, cfg, image_shape, data, split, seed, log):
     params = init_params(model, image_shape, seed + 100)
     first = phases("vae2", cfg)[:1]
     params, history, seconds = _fit_logged(
-        IMAGE_BRANCH, params, model, first, cfg, data, split, seed + 100, log
+        IMAGE_BRANCH, params, model, first, cfg, data, split, seed + 100, log, out
     )
     save_checkpoint(out, "vae2", cfg, image_shape, params, {"train_seconds": seconds}, history)
     return params, history, seconds
@@ -332,7 +337,7 @@ def train_models(
             image_history, image_seconds = [], 0.0
             phase_list = phases(name, cfg)
         params, history, seconds = _fit_logged(
-            name, params, model, phase_list, cfg, data, split, seed + number, log
+            name, params, model, phase_list, cfg, data, split, seed + number, log, out
         )
         history = image_history + history
         best = min(r["val/loss/action"] for r in history if r["phase"] in ("joint", "action"))

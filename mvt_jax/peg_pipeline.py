@@ -6,8 +6,8 @@ et al.'s representation once per entry of `representations` (the full model and 
 proprio; `privileged`: the hole-relative state, the upper bound), then `evaluate` every policy
 beside the scripted heuristic and random actions by insertion success, and write report.md.
 A finished stage is reused when the folder is opened again; an interrupted collection resumes at
-its first missing shard and PPO from its newest checkpoint (a representation interrupted
-mid-training starts again).
+its first missing shard, a representation from its last mid-training save (epoch_checkpoint)
+and PPO from its newest checkpoint.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from mvt_jax import peg_representation as rep
 from mvt_jax.config import require
 from mvt_jax.data import peg as peg_data
 from mvt_jax.data.group import to_uint8
+from mvt_jax.epoch_checkpoint import EpochCheckpoint
 from mvt_jax.models.multimodal import MODALITIES
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation
@@ -327,16 +328,16 @@ def stage_pretrain(folder: Path, cfg: PegTrainConfig, data: dict) -> dict[str, P
         if finished.exists():
             print(f"[pretrain] reusing {out}")
         else:
-            start = time.perf_counter()
+            partial = EpochCheckpoint.of_model(out)  # resumes a training killed mid-way
             _, history = rep.train(
                 data,
                 representation_config(cfg, name),
                 out,
                 log=lambda r, name=name: log_metrics(folder, dict(r, model=name)),
+                checkpoint=partial,
             )
-            files.write_json(
-                finished, {"train_seconds": time.perf_counter() - start, "history": history}
-            )
+            files.write_json(finished, {"train_seconds": partial.elapsed(), "history": history})
+            partial.clear()
             viz.metric_panels(
                 history, representation_panels(history), folder / "figures" / f"{name}.png", name
             )

@@ -32,6 +32,7 @@ from mvt_jax import config as config_lib
 from mvt_jax import files, sharding
 from mvt_jax.config import require
 from mvt_jax.data.peg import BATCH_KEYS, INDEX_KEYS, PegDataConfig, batch_of, collect
+from mvt_jax.epoch_checkpoint import EpochCheckpoint
 from mvt_jax.models.multimodal import (
     LossWeights,
     MultimodalConfig,
@@ -281,8 +282,12 @@ def train(
     cfg: RepresentationConfig,
     folder: Path,
     log: Callable[[dict], None] = lambda record: None,
+    checkpoint: EpochCheckpoint | None = None,
 ):
-    """Trains on data['train_index'], keeps the best validation-loss params in folder."""
+    """Trains on data['train_index'], keeps the best validation-loss params in folder.
+
+    checkpoint: saves the progress between epochs and, when it holds a save, resumes from it
+    (ending on the params an uninterrupted training would)."""
     cfg.validate()
     train_index, val_index = data["train_index"], data["val_index"]
     if len(train_index) < cfg.batch_size:
@@ -324,9 +329,24 @@ def train(
         TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), key), mesh
     )
     rng = np.random.default_rng(cfg.seed)
-    best, history = np.inf, []
+    best, history, first_epoch = np.inf, [], 0
+    checkpoint = checkpoint or EpochCheckpoint(None)
+    resumed = checkpoint.load()
+    if resumed is not None:
+        saved, arrays = resumed
+        state = sharding.replicate(arrays(state), mesh)
+        best, history, first_epoch = saved["best"], saved["history"], saved["epoch"] + 1
+        rng.bit_generator.state = saved["rng"]
     folder = Path(folder).resolve()
-    for epoch in tqdm(range(cfg.epochs), desc="representation", unit="epoch", leave=False):
+    epochs = tqdm(
+        range(first_epoch, cfg.epochs),
+        desc="representation",
+        unit="epoch",
+        leave=False,
+        initial=first_epoch,
+        total=cfg.epochs,
+    )
+    for epoch in epochs:
         start = time.perf_counter()
         batches = shuffled_batches(rng, train_index, cfg.batch_size)
         state, train_metrics = epoch_fn(state, on_device, None, batches)
@@ -349,6 +369,8 @@ def train(
         if record["val/loss"] < best:
             best = record["val/loss"]
             save_representation(folder, cfg, state.params, {"epoch": epoch, **record})
+        progress = {"epoch": epoch, "best": float(best), "history": history}
+        checkpoint.maybe_save(state, dict(progress, rng=rng.bit_generator.state))
     _, params, meta = load_representation(folder)
     probe = tip_offset_probe(model, params, data, on_device, cfg.batch_size)
     if probe:

@@ -5,7 +5,8 @@ each entry of `policies` sees (the frozen latent of the `ppo.encoder` model; the
 state or the pixels as baselines), `evaluate` everything in closed loop beside the perfect and
 random policies, then write report.md. Each stage is skipped when its output already exists in the
 run folder, so re-running on the same folder resumes instead of starting over (a study model
-interrupted mid-training starts again; PPO continues from its newest checkpoint).
+interrupted mid-training continues from its last mid-training save, PPO from its newest
+checkpoint).
 """
 
 from __future__ import annotations

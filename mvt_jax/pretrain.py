@@ -24,6 +24,7 @@ from flax import struct
 from tqdm import tqdm
 
 from mvt_jax import sharding
+from mvt_jax.epoch_checkpoint import EpochCheckpoint
 
 TermsFn = Callable[[Any, jax.Array, jax.Array, jax.Array, bool], dict[str, jax.Array]]
 
@@ -307,6 +308,7 @@ def fit(
     desc: str = "train",
     mesh="auto",
     augment=None,
+    checkpoint: EpochCheckpoint | None = None,
 ):
     """Trains params through the phases in order; returns (params, history).
 
@@ -315,6 +317,8 @@ def fit(
     parameters when select_best is set. history: one dict of metrics per epoch.
     mesh: "auto" splits each batch over all local devices (data parallel, sharding.data_mesh);
     None keeps one device; or a 1-D `data` Mesh. augment: see make_step (training batches only).
+    checkpoint: saves the progress between epochs and, when it holds a save, resumes from it
+    (ending on the params an uninterrupted fit would).
     """
     mesh = sharding.resolve(mesh)
     sharding.check_batch(batch_size, mesh)
@@ -328,7 +332,12 @@ def fit(
     history = []
     key = jax.random.PRNGKey(seed)
     steps_per_epoch = len(train_index) // batch_size
+    checkpoint = checkpoint or EpochCheckpoint(None)
+    resumed = checkpoint.load()  # (state, arrays) of the save to go on from, until its phase
     for phase_number, phase in enumerate(phases):
+        key, phase_key = jax.random.split(key)
+        if resumed is not None and resumed[0]["phase"] > phase_number:
+            continue  # finished before the save: its history and params are in the save
         optimizer = make_optimizer(params, learning_rate, phase.trainable)
         warmup = {k: round(v * steps_per_epoch) for k, v in phase.warmup_epochs.items()}
         epoch_fn = make_epoch(
@@ -339,12 +348,25 @@ def fit(
             mesh=mesh,
             augment=augment,
         )
-        key, phase_key = jax.random.split(key)
-        state = sharding.replicate(
-            TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), phase_key), mesh
+        state = TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), phase_key)
+        best_value, best_params, first_epoch = np.inf, params, 0
+        if resumed is not None:
+            saved, arrays = resumed
+            arrays = arrays({"state": state, "best": params})
+            state, best_params = arrays["state"], arrays["best"]
+            best_value, first_epoch = saved["best_value"], saved["epoch"] + 1
+            history = saved["history"]
+            rng.bit_generator.state = saved["rng"]
+            resumed = None
+        state = sharding.replicate(state, mesh)
+        bar = tqdm(
+            range(first_epoch, phase.epochs),
+            desc=f"{desc} [{phase.name}]",
+            unit="epoch",
+            leave=False,
+            initial=first_epoch,
+            total=phase.epochs,
         )
-        best_value, best_params = np.inf, params
-        bar = tqdm(range(phase.epochs), desc=f"{desc} [{phase.name}]", unit="epoch", leave=False)
         for epoch in bar:
             start = time.perf_counter()
             batches = shuffled_batches(rng, train_index, batch_size)
@@ -370,5 +392,8 @@ def fit(
                 if value < best_value:
                     best_value, best_params = value, state.params
             bar.set_postfix_str(f"train {record['train/loss/total']:.4f}")
+            progress = {"phase": phase_number, "epoch": epoch, "best_value": float(best_value)}
+            progress.update(history=history, rng=rng.bit_generator.state)
+            checkpoint.maybe_save({"state": state, "best": best_params}, progress)
         params = best_params if phase.select_best else state.params
     return params, history

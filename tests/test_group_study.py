@@ -14,7 +14,8 @@ import numpy as np
 import optax
 import pytest
 
-from mvt_jax import evaluate, files, group_study, losses, pretrain, viz
+from mvt_jax import epoch_checkpoint, evaluate, files, group_study, losses, pretrain, viz
+from mvt_jax.epoch_checkpoint import EpochCheckpoint
 from mvt_jax.models.cnn import CNNPolicy, ConvConfig
 from mvt_jax.models.conv_vae import VAE, VAEConfig, depth_to_space
 
@@ -477,3 +478,53 @@ def test_a_crash_before_the_checkpoint_is_complete_leaves_the_model_to_train_aga
     monkeypatch.undo()
     assert list(group_study.train_models(arrays, cfg, tmp_path, seed=0)) == ["cnn"]
     assert json.loads((tmp_path / "cnn" / "history.json").read_text())[0]["epoch"] >= 0
+
+
+def test_a_fit_killed_between_epochs_resumes_to_the_params_of_one_never_killed(tiny_data, tmp_path):
+    """vae2's two phases (the second with a frozen encoder's optimizer), killed in the first
+    phase, resumed, killed in the second, resumed: the same params and history as one fit."""
+    _, data = tiny_data
+    model = group_study.build_model("vae2", CFG, (SIZE, SIZE))
+    params = group_study.init_params(model, (SIZE, SIZE), 0)
+
+    def fit(checkpoint=None, log=lambda record: None):
+        return pretrain.fit(
+            params,
+            group_study.terms_fn(model),
+            group_study.phases("vae2", CFG),  # 2 + 3 epochs
+            data,
+            np.arange(24),
+            np.arange(24, 32),
+            learning_rate=CFG.learning_rate,
+            batch_size=CFG.batch_size,
+            l2=CFG.l2,
+            regulariser=losses.l2_penalty,
+            seed=0,
+            checkpoint=checkpoint,
+            log=log,
+        )
+
+    expected, expected_history = fit()
+    path = tmp_path / epoch_checkpoint.NAME
+    # Killed in the log of that call's 2nd epoch (phase 0 epoch 1: the save holds epoch 0), then
+    # of its 3rd (phase 1 epoch 1: the save holds phase 0 and phase 1's epoch 0).
+    for kill_at, held in ((2, 1), (3, 3)):
+        records = []
+
+        def log(record, kill_at=kill_at, records=records):
+            records.append(record)
+            if len(records) == kill_at:
+                raise KeyboardInterrupt
+
+        with pytest.raises(KeyboardInterrupt):
+            fit(EpochCheckpoint(path, every_s=0.0), log)
+        saved = EpochCheckpoint(path).load()[0]
+        assert len(saved["history"]) == held
+    checkpoint = EpochCheckpoint(path, every_s=0.0)
+    trained, history = fit(checkpoint)
+    assert _equal(trained, expected)
+    timing = ("seconds", "samples_per_s")
+    assert [{k: v for k, v in r.items() if k not in timing} for r in history] == [
+        {k: v for k, v in r.items() if k not in timing} for r in expected_history
+    ]
+    assert checkpoint.elapsed() > checkpoint.earlier_seconds > 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -295,13 +297,22 @@ def test_reconstruction_baseline_decodes_its_inputs_and_learns(peg_data):
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
 
 
-def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, tmp_path):
-    from envs.peg_insertion import PROPRIO_POSE
-    from mvt_jax.peg_representation import RepresentationConfig, auroc, load_representation, train
+@pytest.fixture(scope="module")
+def trained(peg_data, tmp_path_factory):
+    """(config, params, history, log records, folder) of 2 epochs on the small batch."""
+    from mvt_jax.peg_representation import RepresentationConfig, train
 
     cfg = RepresentationConfig(batch_size=8, epochs=2, learning_rate=1e-3)
-    records = []
-    params, history = train(peg_data, cfg, tmp_path / "rep", log=records.append)
+    records, folder = [], tmp_path_factory.mktemp("rep")
+    params, history = train(peg_data, cfg, folder, log=records.append)
+    return cfg, params, history, records, folder
+
+
+def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, trained):
+    from envs.peg_insertion import PROPRIO_POSE
+    from mvt_jax.peg_representation import auroc, load_representation
+
+    _, params, history, records, folder = trained
     assert len(history) == 2 and records[:2] == history
     probe = records[2]  # after training: the hole probe of the kept params, also in model.json
     for name in ("latent", "proprio_only", "depth_pixels", "mean"):
@@ -324,11 +335,43 @@ def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, tmp_path
     held = peg_data["proprio"][val][:, PROPRIO_POSE] - peg_data["ee_next"][val]
     np.testing.assert_allclose(last["val/ee_mse_hold_baseline"], np.mean(held**2), rtol=1e-5)
     best = min(range(2), key=lambda i: history[i]["val/loss"])
-    model, loaded, meta = load_representation(tmp_path / "rep")
+    model, loaded, meta = load_representation(folder)
     assert meta["epoch"] == best
     assert meta["probe/hole_offset_mm/latent"] == probe["probe/hole_offset_mm/latent"]
     jax.tree.map(np.testing.assert_array_equal, loaded, params)
     np.testing.assert_allclose(auroc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1])), 0.75)
+
+
+def test_a_training_killed_between_epochs_resumes_to_the_params_of_one_never_killed(
+    peg_data, trained, tmp_path
+):
+    from mvt_jax.epoch_checkpoint import EpochCheckpoint
+    from mvt_jax.peg_representation import train
+
+    cfg, expected, expected_history, _, _ = trained
+
+    def killed_at_epoch_1(record):
+        if record.get("epoch") == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(
+            peg_data,
+            cfg,
+            tmp_path / "twice",
+            killed_at_epoch_1,
+            EpochCheckpoint.of_model(tmp_path / "twice", every_s=0.0),
+        )
+    partial = EpochCheckpoint.of_model(tmp_path / "twice")
+    params, history = train(peg_data, cfg, tmp_path / "twice", checkpoint=partial)
+    assert partial.earlier_seconds > 0  # it resumed (at epoch 1)
+    jax.tree.map(np.testing.assert_array_equal, params, expected)
+    timing = ("seconds", "samples_per_s")
+
+    def untimed(records):  # as JSON text, where NaN (AUROC of one class) equals NaN
+        return json.dumps([{k: v for k, v in r.items() if k not in timing} for r in records])
+
+    assert untimed(history) == untimed(expected_history)
 
 
 def test_ridge_probe_recovers_a_linear_target_and_scores_the_mean_baseline():
