@@ -23,14 +23,21 @@ from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
 from mvt_jax.peg_pipeline import success_rates
 
 
-def success(
-    env: PegInsertion, worlds: int, steps: int, aim_error: float, seed: int, aim_angle: float = 0.0
-) -> dict:
-    """The heuristic's rates, scored by the pipeline's own evaluation (success_rates)."""
+def aimed_heuristic(env: PegInsertion, aim_error: float, aim_angle: float):
+    """The heuristic aiming `aim_error` metres off the hole towards `aim_angle` degrees."""
     angle = math.radians(aim_angle)
     aim = jnp.array([aim_error * math.cos(angle), aim_error * math.sin(angle)])
-    policy = {"heuristic": lambda state, key: heuristic_action(env, state, aim)}
-    return success_rates(env, policy, worlds, steps, seed)["heuristic"]
+    return lambda state, key: heuristic_action(env, state, aim)
+
+
+def success(
+    env: PegInsertion, worlds: int, steps: int, aim_error: float, seed: int, angles=(0.0,)
+) -> list[dict]:
+    """The heuristic's rates at each aim angle, scored by the pipeline's own evaluation
+    (success_rates: the angles are policies of one compiled program, on the same worlds)."""
+    policies = {f"{angle:g}": aimed_heuristic(env, aim_error, angle) for angle in angles}
+    rates = success_rates(env, policies, worlds, steps, seed)
+    return [rates[f"{angle:g}"] for angle in angles]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,10 +62,10 @@ def main(argv: list[str] | None = None) -> int:
                 peg_shape=shape, image_size=0, solver_iterations=iterations, ls_iterations=ls
             )
             env = PegInsertion(cfg)
-            for angle in args.aim_angle:  # each angle compiles its rollouts (the aim is a constant)
+            rates = success(env, args.worlds, args.steps, args.aim_error, args.seed, args.aim_angle)
+            for angle, rate in zip(args.aim_angle, rates, strict=True):
                 row = {"shape": shape, "solver_iterations": iterations, "ls_iterations": ls}
-                row.update({"aim_error": args.aim_error, "aim_angle": angle})
-                row.update(success(env, args.worlds, args.steps, args.aim_error, args.seed, angle))
+                row.update({"aim_error": args.aim_error, "aim_angle": angle, **rate})
                 results.add(row)
     return 0
 
