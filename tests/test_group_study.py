@@ -41,8 +41,9 @@ def tiny_data():
     return arrays, data
 
 
-def _train(name, data, phases=None, params=None):
-    """Trains model `name` on 24 of the tiny samples (validating on 8) from params or an init."""
+def _train(name, data, phases=None, params=None, **fit_args):
+    """Trains model `name` on 24 of the tiny samples (validating on 8) from params or an init
+    (fit_args: pretrain.fit's checkpoint, log ...)."""
     model = group_study.build_model(name, CFG, (SIZE, SIZE))
     if params is None:
         params = group_study.init_params(model, (SIZE, SIZE), 0)
@@ -58,6 +59,7 @@ def _train(name, data, phases=None, params=None):
         l2=CFG.l2,
         regulariser=losses.l2_penalty,
         seed=0,
+        **fit_args,
     )
     return model, params, trained, history
 
@@ -484,25 +486,9 @@ def test_a_fit_killed_between_epochs_resumes_to_the_params_of_one_never_killed(t
     """vae2's two phases (the second with a frozen encoder's optimizer), killed in the first
     phase, resumed, killed in the second, resumed: the same params and history as one fit."""
     _, data = tiny_data
-    model = group_study.build_model("vae2", CFG, (SIZE, SIZE))
-    params = group_study.init_params(model, (SIZE, SIZE), 0)
 
-    def fit(checkpoint=None, log=lambda record: None):
-        return pretrain.fit(
-            params,
-            group_study.terms_fn(model),
-            group_study.phases("vae2", CFG),  # 2 + 3 epochs
-            data,
-            np.arange(24),
-            np.arange(24, 32),
-            learning_rate=CFG.learning_rate,
-            batch_size=CFG.batch_size,
-            l2=CFG.l2,
-            regulariser=losses.l2_penalty,
-            seed=0,
-            checkpoint=checkpoint,
-            log=log,
-        )
+    def fit(checkpoint=None, log=lambda record: None):  # vae2's 2 + 3 epochs
+        return _train("vae2", data, checkpoint=checkpoint, log=log)[2:]
 
     expected, expected_history = fit()
     path = tmp_path / epoch_checkpoint.NAME
