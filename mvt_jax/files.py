@@ -70,14 +70,14 @@ def read_jsonl(path: str | Path) -> list[Any]:
     return records
 
 
-def keep_jsonl(path: str | Path, keep: Callable[[Any], bool]) -> int:
-    """Rewrites a JSON-lines log (atomically) with only the records `keep` accepts; returns how
-    many it dropped (torn lines included). A missing log is left missing."""
+def keep_jsonl(path: str | Path, keep: Callable[[Any], bool]) -> tuple[list[Any], int]:
+    """Rewrites a JSON-lines log (atomically) with only the records `keep` accepts; returns
+    (those records, how many lines it dropped, torn ones included). A missing log stays missing."""
     path = Path(path)
     if not path.exists():
-        return 0
+        return [], 0
     lines = path.read_text().splitlines()
     kept = [record for record in read_jsonl(path) if keep(record)]
     if len(kept) < len(lines):
         write_text(path, "".join(json.dumps(record) + "\n" for record in kept))
-    return len(lines) - len(kept)
+    return kept, len(lines) - len(kept)

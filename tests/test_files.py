@@ -54,9 +54,11 @@ def test_a_log_torn_by_a_killed_writer_keeps_every_whole_record(tmp_path):
 
 def test_keep_jsonl_rewrites_the_log_with_the_records_kept(tmp_path):
     path = tmp_path / "progress.jsonl"
-    assert files.keep_jsonl(path, lambda r: True) == 0 and not path.exists()
+    assert files.keep_jsonl(path, lambda r: True) == ([], 0) and not path.exists()
     path.write_text('{"step": 1}\n{"step": 2}\n{"step": 3}\n{"step": 4, "ev')
-    assert files.keep_jsonl(path, lambda r: r["step"] != 2) == 2  # one refused, one torn
+    kept = [{"step": 1}, {"step": 3}]
+    assert files.keep_jsonl(path, lambda r: r["step"] != 2) == (kept, 2)  # one refused, one torn
     assert path.read_text() == '{"step": 1}\n{"step": 3}\n'
     before = path.stat().st_mtime_ns
-    assert files.keep_jsonl(path, lambda r: True) == 0 and path.stat().st_mtime_ns == before
+    assert files.keep_jsonl(path, lambda r: True) == (kept, 0)
+    assert path.stat().st_mtime_ns == before

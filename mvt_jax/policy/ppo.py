@@ -269,7 +269,7 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
     # would zigzag the reward curve beside the redone ones; and the resumed run evaluates its
     # checkpoint again. Kept: what the checkpoint holds (no checkpoint: nothing).
     log_path = folder / "progress.jsonl"
-    dropped = files.keep_jsonl(
+    held, dropped = files.keep_jsonl(
         log_path,
         lambda r: (
             r.get("step", 0) < done_steps or (r.get("step") == done_steps and EVAL_REWARD not in r)
@@ -279,7 +279,6 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
         print(f"[ppo] dropped {dropped} progress records past the checkpoint of step {done_steps}")
     # The time the checkpoint's steps took: a resumed run's clock (its records' seconds, its
     # train_seconds) goes on from there instead of counting only the steps after the kill.
-    held = files.read_jsonl(log_path) if done_steps and log_path.exists() else []
     start = time.perf_counter() - max((r.get("seconds", 0.0) for r in held), default=0.0)
     bar = tqdm(total=cfg.num_timesteps, initial=done_steps, desc=desc, unit="step")
     clock = {"start": start, "last": done_steps}
