@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 from flax import serialization
 
 from mvt_jax import files
@@ -42,30 +43,33 @@ class EpochCheckpoint:
         """The save of the training that writes its finished model into `folder`."""
         return cls(Path(folder) / NAME, every_s)
 
-    def load(self) -> tuple[dict, Callable[[Any], Any]] | None:
+    def load(self, rng: np.random.Generator) -> tuple[dict, Callable[[Any], Any]] | None:
         """(the saved state, a function giving the saved arrays as NumPy in the structure of the
-        tree it is passed), or None without a save. Starts the training clock: call it when the
-        training starts."""
+        tree it is passed), or None without a save; `rng` (the batch shuffler) is put back in its
+        saved state. Starts the training clock: call it when the training starts."""
         self._started = self._saved = time.perf_counter()
         if self.path is None or not self.path.exists():
             return None
         saved = serialization.msgpack_restore(self.path.read_bytes())
         state = json.loads(saved["state"])
         self.earlier_seconds = state.pop("elapsed_seconds")
+        rng.bit_generator.state = state.pop("rng")
         return state, lambda like: serialization.from_state_dict(like, saved["arrays"])
 
     def elapsed(self) -> float:
         """Seconds of training so far, those before a resume included."""
         return self.earlier_seconds + time.perf_counter() - self._started
 
-    def maybe_save(self, arrays: Any, state: dict) -> bool:
+    def maybe_save(self, arrays: Any, state: dict, rng: np.random.Generator) -> bool:
         """Saves when `every_s` has passed since the last save (or the start); True if it did.
-        `state` must be JSON-serialisable (a NumPy generator's bit_generator.state is)."""
+        `state` must be JSON-serialisable; `rng` is the batch shuffler, saved in its state now."""
         if self.path is None or time.perf_counter() - self._saved < self.every_s:
             return False
         payload = {
             "arrays": serialization.to_state_dict(jax.device_get(arrays)),
-            "state": json.dumps({**state, "elapsed_seconds": self.elapsed()}),
+            "state": json.dumps(
+                {**state, "rng": rng.bit_generator.state, "elapsed_seconds": self.elapsed()}
+            ),
         }
         self.path.parent.mkdir(parents=True, exist_ok=True)
         files.atomic_write(self.path, lambda f: f.write(serialization.msgpack_serialize(payload)))

@@ -331,12 +331,11 @@ def train(
     rng = np.random.default_rng(cfg.seed)
     best, history, first_epoch = np.inf, [], 0
     checkpoint = checkpoint or EpochCheckpoint(None)
-    resumed = checkpoint.load()
+    resumed = checkpoint.load(rng)
     if resumed is not None:
         saved, arrays = resumed
         state = sharding.replicate(arrays(state), mesh)
         best, history, first_epoch = saved["best"], saved["history"], saved["epoch"] + 1
-        rng.bit_generator.state = saved["rng"]
     folder = Path(folder).resolve()
     epochs = tqdm(
         range(first_epoch, cfg.epochs),
@@ -370,7 +369,7 @@ def train(
             best = record["val/loss"]
             save_representation(folder, cfg, state.params, {"epoch": epoch, **record})
         progress = {"epoch": epoch, "best": float(best), "history": history}
-        checkpoint.maybe_save(state, dict(progress, rng=rng.bit_generator.state))
+        checkpoint.maybe_save(state, progress, rng)
     _, params, meta = load_representation(folder)
     probe = tip_offset_probe(model, params, data, on_device, cfg.batch_size)
     if probe:

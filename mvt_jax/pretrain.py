@@ -333,7 +333,7 @@ def fit(
     key = jax.random.PRNGKey(seed)
     steps_per_epoch = len(train_index) // batch_size
     checkpoint = checkpoint or EpochCheckpoint(None)
-    resumed = checkpoint.load()  # (state, arrays) of the save to go on from, until its phase
+    resumed = checkpoint.load(rng)  # (state, arrays) of the save to go on from, until its phase
     for phase_number, phase in enumerate(phases):
         key, phase_key = jax.random.split(key)
         if resumed is not None and resumed[0]["phase"] > phase_number:
@@ -356,7 +356,6 @@ def fit(
             state, best_params = arrays["state"], arrays["best"]
             best_value, first_epoch = saved["best_value"], saved["epoch"] + 1
             history = saved["history"]
-            rng.bit_generator.state = saved["rng"]
             resumed = None
         state = sharding.replicate(state, mesh)
         bar = tqdm(
@@ -393,7 +392,8 @@ def fit(
                     best_value, best_params = value, state.params
             bar.set_postfix_str(f"train {record['train/loss/total']:.4f}")
             progress = {"phase": phase_number, "epoch": epoch, "best_value": float(best_value)}
-            progress.update(history=history, rng=rng.bit_generator.state)
-            checkpoint.maybe_save({"state": state, "best": best_params}, progress)
+            checkpoint.maybe_save(
+                {"state": state, "best": best_params}, dict(progress, history=history), rng
+            )
         params = best_params if phase.select_best else state.params
     return params, history

@@ -504,7 +504,7 @@ def test_a_fit_killed_between_epochs_resumes_to_the_params_of_one_never_killed(t
 
         with pytest.raises(KeyboardInterrupt):
             fit(EpochCheckpoint(path, every_s=0.0), log)
-        saved = EpochCheckpoint(path).load()[0]
+        saved = EpochCheckpoint(path).load(np.random.default_rng())[0]
         assert len(saved["history"]) == held
     checkpoint = EpochCheckpoint(path, every_s=0.0)
     trained, history = fit(checkpoint)
