@@ -12,16 +12,19 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # mujoco reads this when imported, so it is set before anything imports it.
 os.environ.setdefault("MUJOCO_GL", "egl")
 # The suite is compile-bound (MJX and brax programs, each compiled once at tiny batches), so on
-# CPU XLA generates code at LLVM -O0: a fresh clone's suite took 15 min 40 s instead of 22 min 5 s
-# on 2 cores (AMD EPYC, session 33); compiles are ~30% faster, while a conv net's training step runs
-# ~10x slower, so the tests keep their training loops short. Numbers may differ from -O2 in the
-# last bits. Put --xla_backend_optimization_level in XLA_FLAGS yourself to choose another level.
-if os.environ["JAX_PLATFORMS"] == "cpu" and "optimization_level" not in os.environ.get(
-    "XLA_FLAGS", ""
-):
-    os.environ["XLA_FLAGS"] = " ".join(
-        [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]
-    ).strip()
+# CPU XLA generates code at LLVM -O0 (a fresh clone's suite: 15 min 40 s instead of 22 min 5 s on 2
+# cores, AMD EPYC, session 33) and with its older, elemental fusion emitters, which compile the
+# peg env's step in 11-12 s instead of 17 s at -O0 (session 36; the suite: see RESULTS). A conv
+# net's training step runs ~10x slower at -O0, so the tests keep their training loops short.
+# Numbers may differ from the defaults' in the last bits. Put either flag in XLA_FLAGS yourself
+# to choose otherwise.
+if os.environ["JAX_PLATFORMS"] == "cpu":
+    for flag, value in (
+        ("xla_backend_optimization_level", "0"),
+        ("xla_cpu_use_fusion_emitters", "false"),
+    ):
+        if flag not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{flag}={value}".strip()
 
 import chex  # noqa: E402
 import jax  # noqa: E402

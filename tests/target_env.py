@@ -38,6 +38,8 @@ class TargetEnv(Env):
 
 
 # PPO small enough for CPU tests that still learns the task (reward -13 -> about 0 per episode).
+# At learning rate 3e-3 it learned, then fell back on some seeds (seed 2 of 0-2 ended at -6.8, and
+# seed 0 at -2.6 with other XLA CPU emitters); at 1e-3 seeds 0-4 ended above -0.3 (session 36).
 TINY = ppo.PPOConfig(
     observation="privileged",
     num_timesteps=40_000,
@@ -47,7 +49,7 @@ TINY = ppo.PPOConfig(
     batch_size=32,
     num_minibatches=4,
     num_updates_per_batch=4,
-    learning_rate=3e-3,
+    learning_rate=1e-3,
     num_evals=3,
     num_eval_envs=16,
     policy_layers=(16, 16),

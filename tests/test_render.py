@@ -421,5 +421,7 @@ def test_carried_surface_renders_the_same_images(still_life, lit):
         for c in (cfg, dataclasses.replace(cfg, carry_surface=True))
     ]
     np.testing.assert_array_equal(frames[0].segmentation, frames[1].segmentation)
-    np.testing.assert_array_equal(frames[0].depth, frames[1].depth)
+    # The same hits; the two programs fuse their arithmetic differently (1 ulp with some of XLA's
+    # CPU emitters).
+    np.testing.assert_allclose(frames[0].depth, frames[1].depth, rtol=1e-6)
     np.testing.assert_allclose(frames[0].rgb, frames[1].rgb, atol=1e-5)

@@ -14,9 +14,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _on_two_devices(script: str, timeout: int) -> dict:
     """Runs tests/scripts/SCRIPT with 2 forced host devices; its last stdout line as JSON."""
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
-    )
+    # Keeps the suite's XLA flags (conftest: faster CPU compiles) and adds the device count.
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     out = subprocess.run(
         [sys.executable, str(ROOT / "tests" / "scripts" / script)],
         check=True,
