@@ -374,6 +374,62 @@ def test_a_training_killed_between_epochs_resumes_to_the_params_of_one_never_kil
     assert untimed(history) == untimed(expected_history)
 
 
+def test_the_standalone_command_resumes_a_killed_training_and_discards_other_settings(
+    peg_data, trained, tmp_path, monkeypatch, capsys
+):
+    """python -m mvt_jax.peg_representation, killed at epoch 1 and run again: it resumes to the
+    params of the fixture's uninterrupted training; with other settings it starts afresh."""
+    from mvt_jax import files
+    from mvt_jax import peg_representation as rep
+
+    cfg, expected, _, _, _ = trained
+    monkeypatch.setattr(rep, "collect", lambda env, data_cfg, seed: peg_data)
+    every_epoch = rep.EpochCheckpoint.of_model
+    monkeypatch.setattr(
+        rep.EpochCheckpoint, "of_model", lambda folder: every_epoch(folder, every_s=0.0)
+    )
+    argv = [
+        f"--config.folder={tmp_path / 'run'}",
+        f"--config.representation.batch_size={cfg.batch_size}",
+        f"--config.representation.epochs={cfg.epochs}",
+        f"--config.representation.learning_rate={cfg.learning_rate}",
+    ]
+    append = files.append_jsonl
+
+    def killed_at_epoch_1(path, record):
+        if record.get("epoch") == 1:
+            raise KeyboardInterrupt
+        append(path, record)
+
+    monkeypatch.setattr(files, "append_jsonl", killed_at_epoch_1)
+    with pytest.raises(KeyboardInterrupt):
+        rep.main(argv)
+    partial = tmp_path / "run" / "checkpoint" / "partial.msgpack"
+    assert partial.exists()
+    monkeypatch.setattr(files, "append_jsonl", append)
+    assert rep.main(argv) == 0
+    assert "resuming the training saved in" in capsys.readouterr().out
+    assert not partial.exists()
+    params = rep.load_representation(tmp_path / "run" / "checkpoint")[1]
+    jax.tree.map(np.testing.assert_array_equal, params, expected)
+    # A save left by other settings is not resumed.
+    monkeypatch.setattr(files, "append_jsonl", killed_at_epoch_1)
+    with pytest.raises(KeyboardInterrupt):
+        rep.main(argv)
+    monkeypatch.setattr(files, "append_jsonl", append)
+
+    class Decided(Exception):
+        pass
+
+    def stop(*args):  # once it has decided what to do with the save, before training
+        raise Decided
+
+    monkeypatch.setattr(rep, "train", stop)
+    with pytest.raises(Decided):
+        rep.main([*argv, "--config.representation.seed=1"])
+    assert "discarding" in capsys.readouterr().out and not partial.exists()
+
+
 def test_ridge_probe_recovers_a_linear_target_and_scores_the_mean_baseline():
     from mvt_jax.peg_representation import ridge_probe
 
