@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm import tqdm
 
 from envs.peg_insertion import PROPRIO_POSE, PegConfig, PegInsertion
 from mvt_jax import config as config_lib
@@ -47,6 +46,7 @@ from mvt_jax.models.multimodal import (
 )
 from mvt_jax.pretrain import (
     TrainState,
+    epoch_bar,
     make_epoch,
     padded_batches,
     restore_params,
@@ -337,15 +337,7 @@ def train(
         state = sharding.replicate(arrays(state), mesh)
         best, history, first_epoch = saved["best"], saved["history"], saved["epoch"] + 1
     folder = Path(folder).resolve()
-    epochs = tqdm(
-        range(first_epoch, cfg.epochs),
-        desc="representation",
-        unit="epoch",
-        leave=False,
-        initial=first_epoch,
-        total=cfg.epochs,
-    )
-    for epoch in epochs:
+    for epoch in epoch_bar(first_epoch, cfg.epochs, "representation"):
         start = time.perf_counter()
         batches = shuffled_batches(rng, train_index, cfg.batch_size)
         state, train_metrics = epoch_fn(state, on_device, None, batches)

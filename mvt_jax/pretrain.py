@@ -273,6 +273,19 @@ def restore_params(path, init_fn: Callable[[], Any]):
     return ocp.StandardCheckpointer().restore(path, target)
 
 
+def epoch_bar(first_epoch: int, epochs: int, desc: str):
+    """The epochs still to train, as a progress bar that counts those a resumed training had
+    already done (it starts at first_epoch of epochs)."""
+    return tqdm(
+        range(first_epoch, epochs),
+        desc=desc,
+        unit="epoch",
+        leave=False,
+        initial=first_epoch,
+        total=epochs,
+    )
+
+
 def shuffled_batches(rng: np.random.Generator, indices: np.ndarray, batch_size: int) -> np.ndarray:
     """[S, B] mini-batches of a fresh permutation (the last partial batch is dropped)."""
     steps = len(indices) // batch_size
@@ -358,14 +371,7 @@ def fit(
             history = saved["history"]
             resumed = None
         state = sharding.replicate(state, mesh)
-        bar = tqdm(
-            range(first_epoch, phase.epochs),
-            desc=f"{desc} [{phase.name}]",
-            unit="epoch",
-            leave=False,
-            initial=first_epoch,
-            total=phase.epochs,
-        )
+        bar = epoch_bar(first_epoch, phase.epochs, f"{desc} [{phase.name}]")
         for epoch in bar:
             start = time.perf_counter()
             batches = shuffled_batches(rng, train_index, batch_size)
