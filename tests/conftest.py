@@ -5,6 +5,8 @@ persistent cache that later runs on the same machine reuse."""
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -14,17 +16,30 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # The suite is compile-bound (MJX and brax programs, each compiled once at tiny batches), so on
 # CPU XLA generates code at LLVM -O0 (a fresh clone's suite: 15 min 40 s instead of 22 min 5 s on 2
 # cores, AMD EPYC, session 33) and with its older, elemental fusion emitters, which compile the
-# peg env's step in 11-12 s instead of 17 s at -O0 (session 36; the suite: see RESULTS). A conv
-# net's training step runs ~10x slower at -O0, so the tests keep their training loops short.
-# Numbers may differ from the defaults' in the last bits. Put either flag in XLA_FLAGS yourself
-# to choose otherwise.
+# peg env's step in 11-12 s instead of 17 s at -O0 (session 36: the suite 16 min 25 s -> 11 min
+# 31 s). A conv net's training step runs ~10x slower at -O0, so the tests keep their training
+# loops short. Numbers may differ from the defaults' in the last bits. Put either flag in
+# XLA_FLAGS yourself to choose otherwise. Newer XLA drops the emitter flag, and XLA aborts the
+# process on a flag it does not know, so it is tried in a subprocess first (~2 s; once, when XLA
+# takes it: the pytest-xdist workers then inherit it in XLA_FLAGS).
+FAST_COMPILE_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
+
+
+def _xla_accepts(flags: str) -> bool:
+    code = "import jax; jax.numpy.zeros(1).block_until_ready()"
+    env = dict(os.environ, XLA_FLAGS=flags)
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=120)
+    return run.returncode == 0
+
+
 if os.environ["JAX_PLATFORMS"] == "cpu":
-    for flag, value in (
-        ("xla_backend_optimization_level", "0"),
-        ("xla_cpu_use_fusion_emitters", "false"),
-    ):
-        if flag not in os.environ.get("XLA_FLAGS", ""):
-            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{flag}={value}".strip()
+    for flag, value in FAST_COMPILE_FLAGS.items():
+        flags = os.environ.get("XLA_FLAGS", "")
+        if flag in flags:
+            continue
+        with_flag = f"{flags} --{flag}={value}".strip()
+        if flag == "xla_backend_optimization_level" or _xla_accepts(with_flag):
+            os.environ["XLA_FLAGS"] = with_flag
 
 import chex  # noqa: E402
 import jax  # noqa: E402
