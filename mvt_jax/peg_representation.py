@@ -434,7 +434,8 @@ def main(argv: list[str] | None = None) -> int:
     config, saved_config = config_lib.to_dict(run), folder / "config.json"
     # A training this command was killed in resumes at its last save, if the settings are the
     # same (the data is collected again, from the same seed).
-    partial = EpochCheckpoint.of_model(folder / "checkpoint")
+    out = folder / "checkpoint"
+    partial = EpochCheckpoint.of_model(out)
     if partial.path.exists():
         before = json.loads(saved_config.read_text()) if saved_config.exists() else None
         if before is not None and config_lib.as_current(PegRepresentationRun, before) == config:
@@ -445,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
     files.write_json(saved_config, config)
     data = collect(PegInsertion(run.env), run.data, seed=run.representation.seed)
     log = functools.partial(files.append_jsonl, folder / "metrics.jsonl")
-    _, history = train(data, run.representation, folder / "checkpoint", log, partial)
+    _, history = train(data, run.representation, out, log, partial)
     partial.clear()
     best = min(history, key=lambda r: r["val/loss"])
     keys = (

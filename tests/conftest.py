@@ -13,6 +13,21 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # MuJoCo's own renderer is the reference for ours; headless through EGL (Mesa llvmpipe on CPU).
 # mujoco reads this when imported, so it is set before anything imports it.
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _with_flag(flags: str, flag: str, value: str) -> str:
+    """XLA_FLAGS `flags` with --flag=value added, unless they name that flag already."""
+    return flags if flag in flags else f"{flags} --{flag}={value}".strip()
+
+
+def _xla_accepts(flags: str) -> bool:
+    """Whether a jax process on CPU runs with these XLA_FLAGS (XLA aborts on an unknown flag)."""
+    code = "import jax; jax.numpy.zeros(1).block_until_ready()"
+    env = dict(os.environ, XLA_FLAGS=flags)
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=120)
+    return run.returncode == 0
+
+
 # The suite is compile-bound (MJX and brax programs, each compiled once at tiny batches), so on
 # CPU XLA generates code at LLVM -O0 (a fresh clone's suite: 15 min 40 s instead of 22 min 5 s on 2
 # cores, AMD EPYC, session 33) and with its older, elemental fusion emitters, which compile the
@@ -22,24 +37,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # XLA_FLAGS yourself to choose otherwise. Newer XLA drops the emitter flag, and XLA aborts the
 # process on a flag it does not know, so it is tried in a subprocess first (~2 s; once, when XLA
 # takes it: the pytest-xdist workers then inherit it in XLA_FLAGS).
-FAST_COMPILE_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
-
-
-def _xla_accepts(flags: str) -> bool:
-    code = "import jax; jax.numpy.zeros(1).block_until_ready()"
-    env = dict(os.environ, XLA_FLAGS=flags)
-    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=120)
-    return run.returncode == 0
-
-
 if os.environ["JAX_PLATFORMS"] == "cpu":
-    for flag, value in FAST_COMPILE_FLAGS.items():
-        flags = os.environ.get("XLA_FLAGS", "")
-        if flag in flags:
-            continue
-        with_flag = f"{flags} --{flag}={value}".strip()
-        if flag == "xla_backend_optimization_level" or _xla_accepts(with_flag):
-            os.environ["XLA_FLAGS"] = with_flag
+    at_o0 = _with_flag(os.environ.get("XLA_FLAGS", ""), "xla_backend_optimization_level", "0")
+    elemental = _with_flag(at_o0, "xla_cpu_use_fusion_emitters", "false")
+    os.environ["XLA_FLAGS"] = elemental if elemental == at_o0 or _xla_accepts(elemental) else at_o0
 
 import chex  # noqa: E402
 import jax  # noqa: E402
