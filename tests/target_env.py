@@ -38,8 +38,11 @@ class TargetEnv(Env):
 
 
 # PPO small enough for CPU tests that still learns the task (reward -13 -> about 0 per episode).
-# At learning rate 3e-3 it learned, then fell back on some seeds (seed 2 of 0-2 ended at -6.8, and
-# seed 0 at -2.6 with other XLA CPU emitters); at 1e-3 seeds 0-4 ended above -0.3 (session 36).
+# Unclipped it learned, then fell back on some seeds: at 3e-3 seed 2 of 0-2 ended at -6.8 (and
+# seed 0 at -2.6 with other XLA CPU emitters); at 1e-3 seed 5 ended at -0.74 and, run as two
+# phases (late_learning_rate 3e-4 from half way), seed 2 fell from -0.17 to -7.4 at 20k steps
+# and stayed. With the gradient's norm clipped at 1.0 (as in the group presets) seeds 0-5 end
+# at -0.01 to -0.11 in one phase and -0.01 to -0.29 in two (session 37).
 TINY = ppo.PPOConfig(
     observation="privileged",
     num_timesteps=40_000,
@@ -50,6 +53,7 @@ TINY = ppo.PPOConfig(
     num_minibatches=4,
     num_updates_per_batch=4,
     learning_rate=1e-3,
+    max_grad_norm=1.0,
     num_evals=3,
     num_eval_envs=16,
     policy_layers=(16, 16),

@@ -206,11 +206,9 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(trained, tmp_path):
 
 
 def test_the_adaptive_kl_schedule_moves_the_learning_rate_and_still_learns(tmp_path):
-    """brax's adaptive-KL schedule (with gradient clipping) is wired through: the learning rate
-    it reports leaves its start value, and PPO still solves the trivial task."""
-    cfg = dataclasses.replace(
-        TINY, learning_rate_schedule="adaptive_kl", desired_kl=0.01, max_grad_norm=1.0
-    )
+    """brax's adaptive-KL schedule (with TINY's gradient clipping) is wired through: the
+    learning rate it reports leaves its start value, and PPO still solves the trivial task."""
+    cfg = dataclasses.replace(TINY, learning_rate_schedule="adaptive_kl", desired_kl=0.01)
     records = []
     ppo.train(TargetEnv(), cfg, tmp_path, seed=0, log=records.append)
     rates = [r["training/learning_rate"] for r in records if "training/learning_rate" in r]
