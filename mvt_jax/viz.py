@@ -128,6 +128,13 @@ def figure_link(folder: Path, name: str, alt: str) -> str:
     return f"![{alt}](figures/{name})\n\n" if drawn else ""
 
 
+def figure_section(folder: Path, title: str, stems: list[str]) -> str:
+    """A report.md section showing figures/<stem>.png for each stem that was drawn (each under
+    its stem's name), or "" when none was."""
+    links = "".join(figure_link(folder, f"{stem}.png", stem) for stem in stems)
+    return f"## {title}\n\n{links}" if links else ""
+
+
 def save_gif(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 4) -> Path:
     """Float frames [T, H, W, 3] in [0, 1] -> an animated GIF, each pixel a scale x scale block."""
     path.parent.mkdir(parents=True, exist_ok=True)

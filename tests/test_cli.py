@@ -49,7 +49,8 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
         assert row["cumulative_by_step"][-1] == pytest.approx(np.mean(row["runs"]), abs=2e-3)
     report = (run / "report.md").read_text()
     assert "| cnn |" in report and "| ppo | " in report  # the scores and where the time went
-    assert "figures/cumulative_reward.png" in report
+    drawn = [f"figures/{path.name}" for path in (run / "figures").glob("*.png")]
+    assert all(f"]({name})" in report for name in drawn), drawn  # the report shows every figure
     # A second run on the same folder reuses every finished stage.
     assert train_cli.main(argv) == 0
     out = capsys.readouterr().out

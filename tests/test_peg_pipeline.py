@@ -56,7 +56,8 @@ def test_train_writes_a_complete_peg_run_folder(peg_run):
         assert max(curve) <= row["ever_inserted"]
     report = (run / "report.md").read_text()
     assert "| full |" in report and "| ppo-latent-full |" in report
-    assert "figures/insertion_success.png" in report
+    drawn = [f"figures/{path.name}" for path in (run / "figures").glob("*.png")]
+    assert len(drawn) == 3 and all(f"]({name})" in report for name in drawn), drawn
     stages = {json.loads(line).get("stage") for line in open(run / "metrics.jsonl")}
     assert {"collect", "ppo", "eval"} <= stages
 
