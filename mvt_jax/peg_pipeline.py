@@ -675,7 +675,7 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
         + tables
         + "\n"
         + viz.figure_link(folder, INSERTION_FIGURE, "insertion")
-        + viz.figure_section(folder, "Training curves", [*representations, *policies])
+        + viz.figure_section(folder, "Training curves", (INSERTION_FIGURE,))
         + timing,
     )
     print(f"wrote {report}")

@@ -415,13 +415,6 @@ STAGES = ("collect", "pretrain", "ppo", "evaluate")
 REWARD_FIGURE = "cumulative_reward.png"  # each policy's cumulative reward against step
 
 
-def training_figures(checkpoints: dict, policies: dict) -> list[str]:
-    """The stems of each model's figures (losses; a VAE's reconstructions and latent traversal)
-    and each PPO policy's reward curve, in figures/ of the run folder."""
-    kinds = ("losses", "reconstructions", "traversal")
-    return [f"{m}_{kind}" for m in checkpoints for kind in kinds] + list(policies)
-
-
 def check_models(cfg, models: tuple[str, ...] | None) -> None:
     """ValueError unless every name in `models` is one of cfg.study.models."""
     if isinstance(cfg, peg_pipeline.PegTrainConfig):
@@ -488,7 +481,7 @@ def train(
         + evaluate.markdown_table(rows)
         + "\n\n"
         + viz.figure_link(folder, REWARD_FIGURE, "cumulative reward")
-        + viz.figure_section(folder, "Training curves", training_figures(checkpoints, policies))
+        + viz.figure_section(folder, "Training curves", (figure.name, REWARD_FIGURE))
         + timing,
     )
     print(f"wrote {report}")

@@ -128,10 +128,12 @@ def figure_link(folder: Path, name: str, alt: str) -> str:
     return f"![{alt}](figures/{name})\n\n" if drawn else ""
 
 
-def figure_section(folder: Path, title: str, stems: list[str]) -> str:
-    """A report.md section showing figures/<stem>.png for each stem that was drawn (each under
-    its stem's name), or "" when none was."""
-    links = "".join(figure_link(folder, f"{stem}.png", stem) for stem in stems)
+def figure_section(folder: Path, title: str, shown: tuple[str, ...]) -> str:
+    """A report.md section showing every figure in folder/figures/ but those already `shown`
+    elsewhere in the report (loss curves, reconstructions, PPO reward ...), each under its
+    name, or "" when there is none."""
+    names = sorted(p.name for p in (Path(folder) / "figures").glob("*.png") if p.name not in shown)
+    links = "".join(figure_link(folder, name, name.removesuffix(".png")) for name in names)
     return f"## {title}\n\n{links}" if links else ""
 
 
