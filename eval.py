@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 
 from envs.group_orientation import GroupOrientation
-from mvt_jax import cli, evaluate, files, group_study, peg_pipeline, pipeline, viz
+from mvt_jax import cli, evaluate, files, group_study, peg_pipeline, pipeline, run_folder, viz
 
 BUILTIN_POLICIES = {"perfect": evaluate.perfect_policy, "random": evaluate.uniform_random_policy}
 
@@ -159,9 +159,11 @@ def evaluate_peg_run(opts, cfg, representations: dict[str, Path], policies: dict
 
 
 def _save_run_outputs(opts, best: str, frames, rows: list[dict]) -> int:
-    """The GIF of policy `best` into the run's figures/, and the rows to --json if given."""
+    """The GIF of policy `best` into the run's figures/ and report.md, and the rows to --json
+    if given."""
     gif = viz.save_gif(frames, Path(opts.run_dir) / "figures" / f"rollout-{best}.gif")
-    print(f"[eval] wrote {gif}")
+    report = run_folder.show_rollouts_in_report(opts.run_dir)
+    print(f"[eval] wrote {gif}" + (f" and showed it in {report}" if report else ""))
     if opts.json:
         opts.json.parent.mkdir(parents=True, exist_ok=True)
         files.write_json(opts.json, {"run": str(opts.run_dir), "rows": rows})

@@ -676,7 +676,9 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
         + "\n"
         + viz.figure_link(folder, INSERTION_FIGURE, "insertion")
         + viz.figure_section(folder, "Training curves", (INSERTION_FIGURE,))
-        + timing,
+        + timing
+        + "\n"
+        + viz.rollout_section(folder),
     )
     print(f"wrote {report}")
     return folder

@@ -482,7 +482,9 @@ def train(
         + "\n\n"
         + viz.figure_link(folder, REWARD_FIGURE, "cumulative reward")
         + viz.figure_section(folder, "Training curves", (figure.name, REWARD_FIGURE))
-        + timing,
+        + timing
+        + "\n"
+        + viz.rollout_section(folder),
     )
     print(f"wrote {report}")
     return folder

@@ -17,7 +17,7 @@ from pathlib import Path
 from tensorboardX import SummaryWriter
 
 from mvt_jax import config as config_lib
-from mvt_jax import files
+from mvt_jax import files, viz
 
 
 def run_folder(cfg) -> Path:
@@ -127,7 +127,6 @@ def log_metrics(folder: Path, record: dict) -> None:
 def train_ppo(folder: Path, name: str, env, cfg, out: Path, seed: int) -> Path:
     """mvt_jax.policy.ppo.train of one policy of a run into `out`, its records logged to the run
     as policy `name`, its reward curve drawn into figures/; returns the policy folder."""
-    from mvt_jax import viz
     from mvt_jax.policy import ppo
 
     policy = ppo.train(
@@ -140,6 +139,17 @@ def train_ppo(folder: Path, name: str, env, cfg, out: Path, seed: int) -> Path:
     )
     viz.ppo_curve(out / "progress.jsonl", folder / "figures" / f"{name}.png", ppo.REWARD_CURVES)
     return policy
+
+
+def show_rollouts_in_report(folder: Path) -> Path | None:
+    """Rewrites report.md's last section to show the rollout GIFs in figures/ (eval.py draws
+    them after train.py wrote the report); None when the run has no report yet."""
+    report = Path(folder) / "report.md"
+    if not report.exists():
+        return None
+    head = report.read_text().split(f"## {viz.ROLLOUTS}\n")[0].rstrip("\n")
+    files.write_text(report, head + "\n\n" + viz.rollout_section(folder))
+    return report
 
 
 class StageClock:

@@ -128,13 +128,26 @@ def figure_link(folder: Path, name: str, alt: str) -> str:
     return f"![{alt}](figures/{name})\n\n" if drawn else ""
 
 
-def figure_section(folder: Path, title: str, shown: tuple[str, ...]) -> str:
-    """A report.md section showing every figure in folder/figures/ but those already `shown`
-    elsewhere in the report (loss curves, reconstructions, PPO reward ...), each under its
-    name, or "" when there is none."""
-    names = sorted(p.name for p in (Path(folder) / "figures").glob("*.png") if p.name not in shown)
-    links = "".join(figure_link(folder, name, name.removesuffix(".png")) for name in names)
+def figure_section(
+    folder: Path, title: str, shown: tuple[str, ...] = (), pattern: str = "*.png"
+) -> str:
+    """A report.md section showing every figure in folder/figures/ matching `pattern` but those
+    already `shown` elsewhere in the report (loss curves, reconstructions, PPO reward ...), each
+    under its name, or "" when there is none."""
+    found = (Path(folder) / "figures").glob(pattern)
+    names = sorted(p.name for p in found if p.name not in shown)
+    links = "".join(figure_link(folder, name, name.rsplit(".", 1)[0]) for name in names)
     return f"## {title}\n\n{links}" if links else ""
+
+
+# The rollout GIFs eval.py draws come after train.py's report, so their section is the report's
+# last: eval.py replaces it in place and a later train.py call keeps it.
+ROLLOUTS = "Rollouts (eval.py)"
+
+
+def rollout_section(folder: Path) -> str:
+    """report.md's last section: the rollout GIFs eval.py wrote into folder/figures/."""
+    return figure_section(folder, ROLLOUTS, pattern="rollout-*.gif")
 
 
 def save_gif(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 4) -> Path:

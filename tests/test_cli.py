@@ -68,7 +68,8 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert eval_cli.main(run_argv) == 0
     out = capsys.readouterr().out
     assert "ppo-latent" in out and "vae1" in out and "perfect" in out
-    assert list((run / "figures").glob("rollout-*.gif"))
+    (gif,) = (run / "figures").glob("rollout-*.gif")
+    assert f"(figures/{gif.name})" in (run / "report.md").read_text()  # and shows it in the report
     # ... but refuses a folder made with other settings.
     assert train_cli.main(argv + ["--config.seed=4"]) == 2
     assert "different config" in capsys.readouterr().err

@@ -128,6 +128,7 @@ def test_eval_scores_a_peg_run_and_writes_a_gif(peg_run, capsys):
     out = capsys.readouterr().out
     assert "heuristic" in out and "ppo-latent-full" in out and "Insertion success" in out
     assert (run / "figures" / "rollout-ppo-latent-full.gif").exists()
+    assert "(figures/rollout-ppo-latent-full.gif)" in (run / "report.md").read_text()
 
 
 @pytest.mark.parametrize(

@@ -11,7 +11,7 @@ import struct
 import pytest
 
 from mvt_jax import pipeline
-from mvt_jax.run_folder import close_tensorboard, log_metrics, open_run
+from mvt_jax.run_folder import close_tensorboard, log_metrics, open_run, show_rollouts_in_report
 
 
 def test_a_folder_from_before_a_new_config_field_reopens_but_other_settings_do_not(tmp_path):
@@ -88,3 +88,24 @@ def test_metrics_go_to_the_jsonl_and_finite_numbers_to_tensorboard(tmp_path):
     log_metrics(tmp_path, {"model": "vae1", "epoch": 4, "loss": 0.25})  # a new writer, a new file
     close_tensorboard()
     assert _tensorboard_scalars(tmp_path / "tb")["vae1/loss"] == [(3, 0.5), (4, 0.25)]
+
+
+def test_the_report_shows_each_rollout_gif_once_however_often_eval_draws_one(tmp_path):
+    (tmp_path / "figures").mkdir()
+    (tmp_path / "figures" / "vae1_losses.png").write_bytes(b"png")
+    assert show_rollouts_in_report(tmp_path) is None  # no report yet: nothing to show it in
+    train_report = "# run\n\n## Wall time\n\n| total | 1.0 |\n"
+    (tmp_path / "report.md").write_text(train_report)
+
+    (tmp_path / "figures" / "rollout-vae1.gif").write_bytes(b"gif")
+    show_rollouts_in_report(tmp_path)
+    show_rollouts_in_report(tmp_path)  # eval.py run again on the same folder
+    (tmp_path / "figures" / "rollout-cnn.gif").write_bytes(b"gif")
+    report = show_rollouts_in_report(tmp_path).read_text()
+
+    assert report.startswith(train_report + "\n## Rollouts (eval.py)\n")  # train.py's part kept
+    assert report.count("## Rollouts") == 1
+    assert (
+        report.count("(figures/rollout-vae1.gif)") == report.count("(figures/rollout-cnn.gif)") == 1
+    )
+    assert "vae1_losses" not in report  # the training curves are train.py's to show
