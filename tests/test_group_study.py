@@ -132,6 +132,18 @@ def test_a_few_steps_lower_the_loss(tiny_data):
     assert history[-1]["train/loss/action"] < history[0]["train/loss/action"]
 
 
+def test_the_joint_vae_learns_the_action_from_its_mean_latent(tiny_data):
+    """vae1's training loss decodes a sampled z, too noisy to fall in 3 epochs of 24 samples
+    (it rose on init seeds 0 and 5); the held-out action loss of the mean latent fell at every
+    epoch on seeds 0-5, by 5-15% at the learning presets' KL weight (RESULTS.md, session 38)."""
+    _, data = tiny_data
+    learning = group_study.phases("vae1", dataclasses.replace(CFG, kl_weight=1e-4))
+    _, _, _, history = _train("vae1", data, learning)
+    val = [record["val/loss/action"] for record in history]
+    assert all(np.diff(val) < 0), val
+    assert val[-1] < 0.97 * val[0], val
+
+
 def test_procedure_2_freezes_the_encoder_and_procedure_3_trains_it(tiny_data):
     _, data = tiny_data
     for name in ("vae2", "vae3"):
