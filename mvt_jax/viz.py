@@ -14,6 +14,15 @@ from PIL import Image  # noqa: E402  (matplotlib's own dependency)
 from mvt_jax import files  # noqa: E402
 
 
+def save_figure(fig, path: Path) -> Path:
+    """Lays out, writes (atomically: a crash leaves the old figure or none, never a torn PNG)
+    and closes a matplotlib figure."""
+    fig.tight_layout()
+    files.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=80))
+    plt.close(fig)
+    return path
+
+
 def dataset_figure(
     arrays: dict[str, np.ndarray], probs: list[float], folder: Path, samples: int = 8
 ) -> Path:
@@ -40,10 +49,7 @@ def dataset_figure(
     ax.set_xlabel("expert action (rad per step)")
     ax.set_ylabel("samples")
     ax.legend()
-    fig.tight_layout()
-    path = folder / "dataset.png"
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    path = save_figure(fig, folder / "dataset.png")
     return path
 
 
@@ -64,9 +70,7 @@ def loss_curves(history: list[dict], path: Path, title: str = "") -> Path:
         ax.set_yscale("log")
     axes[0][0].legend()
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -89,9 +93,7 @@ def metric_panels(
         ax.set_xlabel("epoch")
         ax.legend(fontsize=6)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -115,9 +117,7 @@ def step_curves(
         ax.set_ylim(-0.02, 1.02)
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -156,7 +156,12 @@ def save_gif(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 4) -> P
     pixels = np.round(np.clip(frames, 0.0, 1.0) * 255).astype(np.uint8)
     pixels = pixels.repeat(scale, axis=1).repeat(scale, axis=2)
     images = [Image.fromarray(f) for f in pixels]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    files.atomic_write(
+        path,
+        lambda f: images[0].save(
+            f, format="GIF", save_all=True, append_images=images[1:], duration=1000 // fps, loop=0
+        ),
+    )
     return path
 
 
@@ -181,9 +186,7 @@ def ppo_curve(progress: Path, path: Path, series: dict[str, str]) -> Path | None
     ax.set_ylabel("episode reward")
     ax.legend(fontsize=7)
     ax.set_title(path.stem, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -235,10 +238,7 @@ def vae_figures(
         for row in (0, 1):
             axes[row, i].axis("off")
     fig.suptitle(f"{name}: originals (top) and reconstructions from the mean latent (bottom)")
-    fig.tight_layout()
-    recon_path = folder / f"{name}_reconstructions.png"
-    fig.savefig(recon_path, dpi=80)
-    plt.close(fig)
+    recon_path = save_figure(fig, folder / f"{name}_reconstructions.png")
 
     grid, values = traversal_grid(latents)
     dims = latents.shape[-1]
@@ -262,8 +262,5 @@ def vae_figures(
         f"{name}: latent traversal around the data's mean latent "
         "(decoded image, predicted action below)"
     )
-    fig.tight_layout()
-    traversal_path = folder / f"{name}_traversal.png"
-    fig.savefig(traversal_path, dpi=80)
-    plt.close(fig)
+    traversal_path = save_figure(fig, folder / f"{name}_traversal.png")
     return recon_path, traversal_path

@@ -4,10 +4,14 @@ writer killed mid-line."""
 from __future__ import annotations
 
 import json
+from unittest import mock
 
+import matplotlib.pyplot as plt
+import numpy as np
 import pytest
+from PIL import Image
 
-from mvt_jax import files
+from mvt_jax import files, viz
 
 
 def test_a_write_that_fails_midway_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
@@ -40,6 +44,27 @@ def test_a_failed_first_write_leaves_nothing_and_a_good_one_replaces_the_file(tm
     files.write_text(tmp_path / "report.md", "# run\n")
     assert (tmp_path / "report.md").read_text() == "# run\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json", "report.md"]
+
+
+def test_a_figure_or_gif_killed_mid_save_leaves_the_old_one(tmp_path):
+    """The figures are written like the JSON: report.md never links a torn PNG or GIF."""
+    frames = np.zeros((3, 4, 4, 3))
+    gif = viz.save_gif(frames, tmp_path / "rollout-cnn.gif")
+    old = gif.read_bytes()
+
+    def killed_mid_save(image, f, **kwargs):
+        f.write(b"GIF89a")
+        raise KeyboardInterrupt
+
+    with mock.patch.object(Image.Image, "save", killed_mid_save), pytest.raises(KeyboardInterrupt):
+        viz.save_gif(frames + 1.0, gif)
+    assert gif.read_bytes() == old
+
+    fig = plt.figure()
+    fig.savefig = lambda f, **kwargs: (f.write(b"\x89PNG"), 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        viz.save_figure(fig, tmp_path / "vae1_losses.png")
+    assert [p.name for p in tmp_path.iterdir()] == ["rollout-cnn.gif"]
 
 
 def test_a_log_torn_by_a_killed_writer_keeps_every_whole_record(tmp_path):
