@@ -15,9 +15,10 @@ from mvt_jax import files  # noqa: E402
 
 
 def save_figure(fig, path: Path) -> Path:
-    """Lays out, writes (atomically: a crash leaves the old figure or none, never a torn PNG)
-    and closes a matplotlib figure."""
+    """Lays out, writes and closes a matplotlib figure: atomically (a crash leaves the old
+    figure or none, never a torn PNG), into a folder made if need be."""
     fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
     files.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=80))
     plt.close(fig)
     return path
@@ -27,7 +28,6 @@ def dataset_figure(
     arrays: dict[str, np.ndarray], probs: list[float], folder: Path, samples: int = 8
 ) -> Path:
     """Sample images with their expert actions, and the action histogram of each dataset."""
-    folder.mkdir(parents=True, exist_ok=True)
     fig = plt.figure(figsize=(2 * samples, 5.5))
     grid = fig.add_gridspec(2, samples, height_ratios=[1, 1.2])
     rng = np.random.default_rng(0)
@@ -55,7 +55,6 @@ def dataset_figure(
 
 def loss_curves(history: list[dict], path: Path, title: str = "") -> Path:
     """Train and validation curves of every loss term, one panel per term, phases in sequence."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     terms = sorted({k.split("/", 1)[1] for r in history for k in r if k.startswith("val/loss/")})
     fig, axes = plt.subplots(1, len(terms), figsize=(3.2 * len(terms), 3), squeeze=False)
     x = np.arange(1, len(history) + 1)
@@ -81,7 +80,6 @@ def metric_panels(
     keys missing from the history are skipped, as are panels left empty."""
     panels = {t: [k for k in keys if any(k in r for r in history)] for t, keys in panels.items()}
     panels = {t: keys for t, keys in panels.items() if keys}
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(
         1, max(len(panels), 1), figsize=(3.2 * max(len(panels), 1), 3), squeeze=False
     )
@@ -107,7 +105,6 @@ def step_curves(
     rows = [r for r in rows if r.get(key)]
     if not rows:
         return None
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(5, 3.2))
     for r in rows:
         ax.plot(np.arange(1, len(r[key]) + 1), r[key], label=r["policy"])
@@ -178,7 +175,6 @@ def ppo_curve(progress: Path, path: Path, series: dict[str, str]) -> Path | None
             curves[label] = points
     if not curves:
         return None
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(4.5, 3))
     for label, points in curves.items():
         ax.plot(*zip(*points, strict=True), "o-", label=label, markersize=3)
@@ -222,7 +218,6 @@ def vae_figures(
     from mvt_jax.models.conv_vae import VAE
 
     name, model, params, _ = group_study.load_checkpoint(checkpoint)
-    folder.mkdir(parents=True, exist_ok=True)
     # One encoder pass: the shown originals are the first `count` of the traversal's sample.
     total = len(arrays["image"])
     picks = np.random.default_rng(1).choice(total, max(count, min(traversal_samples, total)), False)
