@@ -184,6 +184,42 @@ def test_model_outputs_and_ablations(peg_data, cfg):
     np.testing.assert_array_equal(a, b)
 
 
+def test_validation_scores_the_added_heads_over_padded_batches(peg_data):
+    """The added heads' held-out scores (scene depth, insertion offset, reward, episode
+    contrast), in batches of 3 over the held-out samples (the last one padded), equal the
+    per-sample errors of one forward pass over all of them."""
+    from mvt_jax.data.peg import BATCH_KEYS, INDEX_KEYS
+    from mvt_jax.models.multimodal import insertion_errors, scene_depth_errors
+    from mvt_jax.peg_representation import make_evaluate, validation_metrics
+
+    cfg = MultimodalConfig(
+        scene_depth_size=16, insertion_head=True, reward_head=True, episode_contrast=True
+    )
+    model = MultimodalModel(cfg)
+    val = peg_data["val_index"]
+    assert len(val) % 3  # so the last batch is padded
+    batch = jax.tree.map(jnp.asarray, batch_of(peg_data, val, True))
+    params = model.init(jax.random.PRNGKey(0), batch, jax.random.PRNGKey(1))["params"]
+    data = {k: jnp.asarray(peg_data[k]) for k in (*BATCH_KEYS, *INDEX_KEYS) if k in peg_data}
+    evaluate = make_evaluate(model, representation_loss(model, LossWeights()))
+    metrics = validation_metrics(evaluate, params, data, val, batch_size=3)
+
+    out = model.apply({"params": params}, batch)
+    reward_mse = np.mean(np.square(out["reward_next"] - batch["reward"]))
+    np.testing.assert_allclose(metrics["reward_rmse"], np.sqrt(reward_mse), rtol=1e-4)
+    depth = scene_depth_errors(out["scene_depth"], batch["depth"], cfg)
+    np.testing.assert_allclose(metrics["scene_depth_mse_cm2"], np.mean(depth), rtol=1e-4)
+    assert 0.0 <= metrics["episode_contrast_accuracy"] <= 1.0  # its distractors: each batch's
+    # No episode of 8 steps goes in, so no insertion score, rather than a made-up 0 ...
+    assert not batch["insertion_mask"].any() and np.isnan(metrics["insertion_rmse_mm"])
+    # ... until some samples are labelled as from episodes that went in.
+    went_in = data["insertion_mask"].at[val[:4]].set(1.0)
+    metrics = validation_metrics(evaluate, params, {**data, "insertion_mask": went_in}, val, 3)
+    cm2 = insertion_errors(out["insertion_offset_cm"], {**batch, "insertion_mask": went_in[val]})
+    expected_mm = 10 * np.sqrt(float(cm2.sum()) / 4)
+    np.testing.assert_allclose(metrics["insertion_rmse_mm"], expected_mm, rtol=1e-4)
+
+
 def test_next_pose_from_now_adds_the_pose_now_to_the_same_head(peg_data):
     from envs.peg_insertion import PROPRIO_POSE
 
