@@ -539,6 +539,26 @@ def test_hdf5_loader_reads_the_original_layout_exactly(tmp_path):
         with h5py.File(tmp_path / "broken.h5", "w") as f:
             f.create_dataset("image", data=first["image"])
         load_episodes([tmp_path / "broken.h5", tmp_path / "episode_0.h5"], PegDataConfig())
+    # Files the loader cannot make a dataset of, each refused by name before any training.
+    bad = {
+        "one_step": ({k: v[:1] for k, v in first.items()}, "1 steps; an episode needs at least 2"),
+        "short_ft": (
+            dict(first, ee_forces_continuous=first["ee_forces_continuous"][:, :20]),
+            "fewer than 32 F/T readings per step",
+        ),
+        "small_images": (
+            dict(first, image=first["image"][:, :32, :32]),
+            "episodes have different image shapes",
+        ),
+    }
+    for name, (fields, message) in bad.items():
+        with h5py.File(tmp_path / f"{name}.h5", "w") as f:
+            for key, value in fields.items():
+                f.create_dataset(key, data=value)
+        with pytest.raises(ValueError, match=message):
+            load_episodes([tmp_path / f"{name}.h5", tmp_path / "episode_0.h5"], PegDataConfig())
+    with pytest.raises(ValueError, match="at least 2 episode files"):
+        load_episodes([tmp_path / "episode_0.h5"], PegDataConfig())
 
 
 def test_training_the_reconstruction_baseline_scores_its_input_errors(peg_data, tmp_path):
