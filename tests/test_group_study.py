@@ -41,22 +41,22 @@ def tiny_data():
     return arrays, data
 
 
-def _train(name, data, phases=None, params=None, **fit_args):
-    """Trains model `name` on 24 of the tiny samples (validating on 8) from params or an init
-    (fit_args: pretrain.fit's checkpoint, log ...)."""
-    model = group_study.build_model(name, CFG, (SIZE, SIZE))
+def _train(name, data, phases=None, params=None, study=CFG, **fit_args):
+    """Trains model `name` of `study` on 24 of the tiny samples (validating on 8) from params or
+    an init (fit_args: pretrain.fit's checkpoint, log ...)."""
+    model = group_study.build_model(name, study, (SIZE, SIZE))
     if params is None:
         params = group_study.init_params(model, (SIZE, SIZE), 0)
     trained, history = pretrain.fit(
         params,
         group_study.terms_fn(model),
-        phases or group_study.phases(name, CFG),
+        phases or group_study.phases(name, study),
         data,
         np.arange(24),
         np.arange(24, 32),
-        learning_rate=CFG.learning_rate,
-        batch_size=CFG.batch_size,
-        l2=CFG.l2,
+        learning_rate=study.learning_rate,
+        batch_size=study.batch_size,
+        l2=study.l2,
         regulariser=losses.l2_penalty,
         seed=0,
         **fit_args,
@@ -142,6 +142,25 @@ def test_the_joint_vae_learns_the_action_from_its_mean_latent(tiny_data):
     val = [record["val/loss/action"] for record in history]
     assert all(np.diff(val) < 0), val
     assert val[-1] < 0.97 * val[0], val
+
+
+def test_the_augmentation_transforms_each_training_batch(tiny_data):
+    """Training through an augmentation that negates the labels is training on negated labels
+    (study.augment=dihedral negates them when it mirrors)."""
+    _, data = tiny_data
+    # No dropout: the augmentation takes its own share of each step's key, changing dropout's.
+    study = dataclasses.replace(CFG, epochs=1, cnn=dataclasses.replace(CFG.cnn, dropout=0.0))
+    one_epoch = group_study.phases("cnn", study)
+    _, _, plain, _ = _train("cnn", data, one_epoch, study=study)
+
+    def negate_labels(images, targets, rng):
+        return images, -targets
+
+    _, _, negated, _ = _train("cnn", data, one_epoch, study=study, augment=negate_labels)
+    flipped = {**data, "targets": -data["targets"]}
+    _, _, on_negated, _ = _train("cnn", flipped, one_epoch, study=study)
+    jax.tree.map(np.testing.assert_array_equal, negated, on_negated)
+    assert not all(jax.tree.leaves(jax.tree.map(np.array_equal, negated, plain)))
 
 
 def test_procedure_2_freezes_the_encoder_and_procedure_3_trains_it(tiny_data):
