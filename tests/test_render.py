@@ -294,14 +294,24 @@ BAD_SCENES = {
         "not convex",
     ),
     "orthographic": ('<worldbody><geom type="sphere" size="1"/>', "orthographic"),
+    "intrinsics": ('<worldbody><geom type="sphere" size="1"/>', "sensorsize/focal"),
+    "tracking_light": (
+        '<worldbody><body><freejoint/><light pos="0 0 3" mode="trackcom"/>'
+        '<geom type="sphere" size="1"/></body>',
+        "track or target a body",
+    ),
+}
+CAMERA_ATTRIBUTES = {
+    "orthographic": ' projection="orthographic"',
+    "intrinsics": ' sensorsize="0.01 0.01" focal="0.01 0.01" resolution="32 32"',
 }
 
 
 @pytest.mark.parametrize("case", sorted(BAD_SCENES))
 def test_clear_errors_for_what_it_cannot_draw(case):
     body, message = BAD_SCENES[case]
-    projection = ' projection="orthographic"' if case == "orthographic" else ""
-    xml = f'<mujoco>{body}<camera name="c" pos="0 0 5"{projection}/></worldbody></mujoco>'
+    camera = CAMERA_ATTRIBUTES.get(case, "")
+    xml = f'<mujoco>{body}<camera name="c" pos="0 0 5"{camera}/></worldbody></mujoco>'
     model = mujoco.MjModel.from_xml_string(xml)
     with pytest.raises(ValueError, match=message):
         Renderer(model, RenderConfig(camera="c", height=32, width=32))
@@ -317,6 +327,12 @@ def test_clear_errors_for_bad_config(still_life):
         Renderer(model, RenderConfig(camera="top", width=300))
     with pytest.raises(ValueError, match="out of range"):
         Renderer(model, RenderConfig(camera=5))
+    with pytest.raises(ValueError, match=r"geom groups must be in \[0, 6\), got \[7\]"):
+        Renderer(model, RenderConfig(camera="top", geom_groups=(0, 7)))
+    with pytest.raises(ValueError, match="background must be an RGB triple"):
+        Renderer(model, RenderConfig(camera="top", background=(0.0, 0.0)))
+    with pytest.raises(ValueError, match="flow_depth_tolerance must be > 0"):
+        Renderer(model, RenderConfig(camera="top", flow_depth_tolerance=0.0))
     # Hiding the group of the unsupported geom is allowed.
     hidden = mujoco.MjModel.from_xml_string(
         '<mujoco><asset><hfield name="h" nrow="3" ncol="3" size="1 1 0.1 0.1"/></asset>'
