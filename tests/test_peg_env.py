@@ -195,6 +195,29 @@ def test_hole_walls_close_the_ring(shape):
         assert inside.all(), f"{(~inside).sum()} ring points outside every wall at depth {depth}"
 
 
+@pytest.mark.parametrize("shape", ["square", "triangle", "hexagon", "round", "semicircle"])
+def test_each_peg_slides_into_its_hole_and_not_beside_it(shape):
+    """Each shape's scene in C MuJoCo (the same MJCF, in milliseconds; the suite steps MJX with
+    the square peg only): the wrist servoed straight down over the hole's centre takes the tip
+    to the floor, 6 mm off centre (3x the clearance) the peg stops on the rim."""
+    import mujoco
+
+    env = PegInsertion(PegConfig(peg_shape=shape, image_size=0))
+    cfg, model = env.config, env.mj_model
+    expected_geom = mujoco.mjtGeom.mjGEOM_BOX if shape == "square" else mujoco.mjtGeom.mjGEOM_MESH
+    assert model.geom_type[env.peg_geom] == expected_geom
+    for offset, stops_at in ((0.0, 0.0), (0.006, cfg.hole_depth)):
+        data = mujoco.MjData(model)
+        start = np.array([offset, 0.0, cfg.hole_depth + 0.01 + env.tip_offset, 0.0])
+        data.qpos[:4] = start
+        for i in range(1000):  # 2 s, the target descending 2.5 cm/s to the floor
+            data.ctrl[:4] = start - [0.0, 0.0, min(0.025 * i * cfg.timestep, 0.05), 0.0]
+            mujoco.mj_step(model, data)
+        tip = data.qpos[:3] - [0.0, 0.0, env.tip_offset]
+        assert abs(tip[2] - stops_at) < cfg.done_tolerance, (offset, tip)
+        assert np.abs(tip[:2] - [offset, 0.0]).max() < cfg.clearance, (offset, tip)
+
+
 def test_clear_errors_for_bad_configs():
     with pytest.raises(ValueError, match="unknown peg_shape 'star'"):
         PegInsertion(PegConfig(peg_shape="star"))
