@@ -109,6 +109,13 @@ def test_an_interrupted_train_prints_the_command_that_resumes_its_folder(
 def test_train_rejects_bad_config_before_running(capsys):
     assert train_cli.main(["--preset", "cpu-smoke", "--config.env.num_people=0"]) == 2
     assert "num_people" in capsys.readouterr().err
+    for argv, message in (
+        (["--epochs", "3"], "unrecognised argument '--epochs' (overrides look like --config."),
+        (["--config.seed"], "--config.seed needs a value"),
+    ):
+        with pytest.raises(SystemExit) as refused:
+            train_cli.main(argv)
+        assert refused.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_eval_prints_table_and_writes_json(tmp_path, capsys):
