@@ -138,7 +138,9 @@ def test_eval_prints_table_and_writes_json(tmp_path, capsys):
     assert rows["random"]["median"] < rows["perfect"]["median"]
 
 
-def test_eval_rejects_unknown_policy(capsys):
+def test_eval_rejects_unknown_policy(tmp_path, capsys):
+    assert eval_cli.main([str(tmp_path)]) == 2
+    assert f"{tmp_path} is not a run folder (no config.json)" in capsys.readouterr().err
     assert eval_cli.main(["--policy", "ckpt/does-not-exist"]) == 2
     assert "unknown policy" in capsys.readouterr().err
     assert eval_cli.main(["--policy", "perfect", "--runs", "0"]) == 2
