@@ -264,8 +264,14 @@ def test_sensor_noise():
     assert 0.005 < residual.std() < 0.015
     assert 0.03 < (np.asarray(noisy.depth)[~far] == 0).mean() < 0.2
     np.testing.assert_array_equal(noisy.segmentation, frame.segmentation)
-    with pytest.raises(ValueError, match="dropout"):
-        SensorNoise(dropout=1.5).validate()
+    for bad, message in (
+        ({"dropout": 1.5}, r"dropout must be in \[0, 1\)"),
+        ({"depth_std": -0.01}, "depth_std must be >= 0"),
+        ({"contrast": -1.0}, "contrast must be >= 0"),
+        ({"max_depth": 0.0}, "max_depth must be > 0"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            SensorNoise(**bad).validate()
 
 
 # An L-shaped prism: 6 vertices at z = 0, the same 6 at z = 1, caps fanned from the corner.
