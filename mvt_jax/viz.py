@@ -49,8 +49,7 @@ def dataset_figure(
     ax.set_xlabel("expert action (rad per step)")
     ax.set_ylabel("samples")
     ax.legend()
-    path = save_figure(fig, folder / "dataset.png")
-    return path
+    return save_figure(fig, folder / "dataset.png")
 
 
 def loss_curves(history: list[dict], path: Path, title: str = "") -> Path:
