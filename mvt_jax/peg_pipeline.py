@@ -34,7 +34,7 @@ from mvt_jax.models.multimodal import MODALITIES
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation
 from mvt_jax.pretrain import to_float_images
-from mvt_jax.run_folder import StageClock, log_metrics, train_ppo
+from mvt_jax.run_folder import StageClock, log_metrics, train_ppo, write_report
 
 
 def _model_change(**fields) -> Callable:
@@ -665,20 +665,16 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
     print(tables)
     timing = clock.finish(folder)
     print(timing)
-    report = folder / "report.md"
-    files.write_text(
-        report,
+    write_report(
+        folder,
         f"# {folder.name}\n\npeg task, preset `{cfg.preset}`, seed {cfg.seed}, "
         f"{cfg.env.peg_shape} peg\n\n## Dataset\n\n"
         + "\n".join(f"- {line}" for line in summary.splitlines())
         + "\n\n"
         + tables
         + "\n"
-        + viz.figure_link(folder, INSERTION_FIGURE, "insertion")
-        + viz.figure_section(folder, "Training curves", (INSERTION_FIGURE,))
-        + timing
-        + "\n"
-        + viz.rollout_section(folder),
+        + viz.figure_link(folder, INSERTION_FIGURE, "insertion"),
+        (INSERTION_FIGURE,),
+        timing,
     )
-    print(f"wrote {report}")
     return folder

@@ -29,7 +29,7 @@ from mvt_jax.data import store
 from mvt_jax.models.conv_vae import VAEConfig
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import OBSERVATIONS, PolicyObservation, frozen_encoder
-from mvt_jax.run_folder import StageClock, log_metrics, open_run, train_ppo
+from mvt_jax.run_folder import StageClock, log_metrics, open_run, train_ppo, write_report
 
 TASKS = ("group", "peg")
 
@@ -469,22 +469,18 @@ def train(
         rows = stage_evaluate(folder, cfg, checkpoints, policies)
     table = evaluate.format_table(rows, cfg.eval.steps)
     print(table)
-    report = folder / "report.md"
     timing = clock.finish(folder)
     print(timing)
-    files.write_text(
-        report,
+    write_report(
+        folder,
         f"# {folder.name}\n\npreset `{cfg.preset}`, seed {cfg.seed}\n\n## Dataset\n\n"
         + "\n".join(f"- {line}" for line in summary.splitlines())
         + f"\n\n![dataset]({figure.relative_to(folder)})\n\n"
         + f"## Closed-loop scores ({cfg.eval.runs} runs x {cfg.eval.steps} steps)\n\n"
         + evaluate.markdown_table(rows)
         + "\n\n"
-        + viz.figure_link(folder, REWARD_FIGURE, "cumulative reward")
-        + viz.figure_section(folder, "Training curves", (figure.name, REWARD_FIGURE))
-        + timing
-        + "\n"
-        + viz.rollout_section(folder),
+        + viz.figure_link(folder, REWARD_FIGURE, "cumulative reward"),
+        (figure.name, REWARD_FIGURE),
+        timing,
     )
-    print(f"wrote {report}")
     return folder

@@ -141,6 +141,17 @@ def train_ppo(folder: Path, name: str, env, cfg, out: Path, seed: int) -> Path:
     return policy
 
 
+def write_report(folder: Path, head: str, shown: tuple[str, ...], timing: str) -> Path:
+    """report.md, the same layout for every task: `head` (the task's tables and the figures it
+    places itself, `shown`), every other figure in figures/, the stages' wall time, and last the
+    rollout GIFs eval.py drew (show_rollouts_in_report rewrites that section alone)."""
+    report = Path(folder) / "report.md"
+    training = viz.figure_section(folder, "Training curves", shown)
+    files.write_text(report, head + training + timing + "\n" + viz.rollout_section(folder))
+    print(f"wrote {report}")
+    return report
+
+
 def show_rollouts_in_report(folder: Path) -> Path | None:
     """Rewrites report.md's last section to show the rollout GIFs in figures/ (eval.py draws
     them after train.py wrote the report); None when the run has no report yet."""
