@@ -134,8 +134,8 @@ def test_a_few_steps_lower_the_loss(tiny_data):
 
 def test_the_joint_vae_learns_the_action_from_its_mean_latent(tiny_data):
     """vae1's training loss decodes a sampled z, too noisy to fall in 3 epochs of 24 samples
-    (it rose on init seeds 0 and 5); the held-out action loss of the mean latent fell at every
-    epoch on seeds 0-5, by 5-15% at the learning presets' KL weight (RESULTS.md, session 38)."""
+    (it rose on init seeds 0 and 5); with this test's settings the held-out action loss of the
+    mean latent fell at each of the 3 epochs on seeds 0-5, by 6-15% (RESULTS.md, session 38)."""
     _, data = tiny_data
     learning = group_study.phases("vae1", dataclasses.replace(CFG, kl_weight=1e-4))
     _, _, _, history = _train("vae1", data, learning)

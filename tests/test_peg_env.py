@@ -197,7 +197,7 @@ def test_hole_walls_close_the_ring(shape):
 
 @pytest.mark.parametrize("shape", ["square", "triangle", "hexagon", "round", "semicircle"])
 def test_each_peg_slides_into_its_hole_and_not_beside_it(shape):
-    """Each shape's scene in C MuJoCo (the same MJCF, in milliseconds; the suite steps MJX with
+    """Each shape's scene in C MuJoCo (the same MJCF, ~0.3 s a shape; the suite steps MJX with
     the square peg only): the wrist servoed straight down over the hole's centre takes the tip
     to the floor, 6 mm off centre (3x the clearance) the peg stops on the rim."""
     import mujoco
