@@ -167,10 +167,7 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
     sweeps = [r for r in results if any("worlds" in row for row in r.get("rows", []))]
     if not sweeps:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from mvt_jax.viz import plt, save_figure  # pyplot on the Agg backend
 
     fig, axes = plt.subplots(
         3,
@@ -219,11 +216,7 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
             ax.set_xscale("log")
             if ax.has_data():
                 ax.set_yscale("log")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 def versions() -> str:

@@ -14,12 +14,12 @@ from PIL import Image  # noqa: E402  (matplotlib's own dependency)
 from mvt_jax import files  # noqa: E402
 
 
-def save_figure(fig, path: Path) -> Path:
+def save_figure(fig, path: Path, dpi: int = 80) -> Path:
     """Lays out, writes and closes a matplotlib figure: atomically (a crash leaves the old
     figure or none, never a torn PNG), into a folder made if need be."""
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    files.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=80))
+    files.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
     plt.close(fig)
     return path
 
