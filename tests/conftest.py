@@ -64,6 +64,13 @@ def pytest_collection_modifyitems(config, items):
                 item.add_marker(skip)
 
 
+def jit_at_o2(fn):
+    """jax.jit compiling `fn` at XLA's -O2 despite the suite's -O0: for a test's own loop of conv
+    training steps, run-bound where the suite is compile-bound (a conv net's gradient: 5 ms a step
+    at -O2 against 54 ms at -O0 for 0.1 s more compile, session 39)."""
+    return jax.jit(fn, compiler_options={"xla_backend_optimization_level": 2})
+
+
 # The cpu-smoke preset's environment: 32x32 images, a 16x16 saliency grid.
 SMALL_GROUP = GroupConfig(image_size=32, conversation=ConversationConfig(saliency_grid=16))
 NUM_WORLDS = 4

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import jit_at_o2
 
 from envs.peg_insertion import PegConfig, PegInsertion
 from mvt_jax.data.peg import (
@@ -275,7 +276,7 @@ def test_representation_learns_on_a_small_batch(peg_data):
     loss_fn = representation_loss(model, LossWeights())
     opt = optax.adam(1e-3)
 
-    @jax.jit
+    @jit_at_o2
     def step(params, opt_state, key):
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, key)
         updates, opt_state = opt.update(grads, opt_state)
@@ -297,7 +298,6 @@ def test_reconstruction_baseline_decodes_its_inputs_and_learns(peg_data):
 
     cfg = MultimodalConfig(objective="reconstruction", modalities=("rgb", "ft", "proprio"))
     model = MultimodalModel(cfg)
-    # 4 samples: a training step of this conv decoder costs ~1.4 s at the tests' -O0 (conftest).
     batch = jax.tree.map(jnp.asarray, batch_of(peg_data, peg_data["train_index"][:4]))
     params = model.init(jax.random.PRNGKey(0), batch, jax.random.PRNGKey(1))["params"]
     assert not {"flow", "contact", "pairing", "ee", "depth"} & set(params)
@@ -320,7 +320,7 @@ def test_reconstruction_baseline_decodes_its_inputs_and_learns(peg_data):
     np.testing.assert_allclose(float(loss), hand + 1e-3 * float(metrics["loss/kl"]), rtol=1e-5)
     opt = optax.adam(1e-3)
 
-    @jax.jit
+    @jit_at_o2
     def step(params, opt_state, key):
         (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, key)
         updates, opt_state = opt.update(grads, opt_state)
