@@ -51,6 +51,34 @@ def test_group_env_throughput_runs_physics_env_and_encoder(tmp_path):
     assert row["compile_s"] > 0 and row["latent_compile_s"] > 0
 
 
+def test_group_compile_probe_times_each_piece(tmp_path):
+    result = _run(
+        "group_compile_probe.py",
+        *("--worlds", "2", "--scan-steps", "2", "--image-size", "16"),
+        tmp_path=tmp_path,
+    )
+    pieces = {row["piece"]: row for row in result["rows"]}
+    for piece in ("mjx_step", "render", "env_step", "scan_2_env_steps"):
+        assert pieces[piece]["compile_s"] > 0 and pieces[piece]["run_s"] > 0, piece
+
+
+def test_ppo_throughput_trains_on_the_latent_and_on_pixels(tmp_path):
+    """The script of the goal "PPO on latent >= 5x pixels" (and the suite's only run of PPO on
+    pixels through brax's vision networks); PPO on privileged state runs in test_policy and in
+    the peg benchmark below."""
+    result = _run(
+        "ppo_throughput.py",
+        *("--observations", "latent", "pixels", "--envs", "4", "--batch-size", "4"),
+        *("--minibatches", "2", "--unroll", "5", "--iterations", "1", "--eval-envs", "2"),
+        *("--episode-length", "10", "--image-size", "16"),
+        tmp_path=tmp_path,
+    )
+    rows = {row["observation"]: row for row in result["rows"]}
+    assert set(rows) == {"latent", "pixels"}
+    for row in rows.values():
+        assert row["envs"] == 4 and row["train_env_steps_per_s"] > 0 and row["compile_s"] > 0
+
+
 def test_peg_env_throughput_runs(tmp_path):
     result = _run(
         "peg_env_throughput.py",
