@@ -667,13 +667,9 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
     print(timing)
     write_report(
         folder,
-        f"# {folder.name}\n\npeg task, preset `{cfg.preset}`, seed {cfg.seed}, "
-        f"{cfg.env.peg_shape} peg\n\n## Dataset\n\n"
-        + "\n".join(f"- {line}" for line in summary.splitlines())
-        + "\n\n"
-        + tables
-        + "\n"
-        + viz.figure_link(folder, INSERTION_FIGURE, "insertion"),
+        f"peg task, preset `{cfg.preset}`, seed {cfg.seed}, {cfg.env.peg_shape} peg",
+        summary,
+        tables + "\n" + viz.figure_link(folder, INSERTION_FIGURE, "insertion"),
         (INSERTION_FIGURE,),
         timing,
     )

@@ -473,9 +473,9 @@ def train(
     print(timing)
     write_report(
         folder,
-        f"# {folder.name}\n\npreset `{cfg.preset}`, seed {cfg.seed}\n\n## Dataset\n\n"
-        + "\n".join(f"- {line}" for line in summary.splitlines())
-        + f"\n\n![dataset]({figure.relative_to(folder)})\n\n"
+        f"preset `{cfg.preset}`, seed {cfg.seed}",
+        summary,
+        f"![dataset]({figure.relative_to(folder)})\n\n"
         + f"## Closed-loop scores ({cfg.eval.runs} runs x {cfg.eval.steps} steps)\n\n"
         + evaluate.markdown_table(rows)
         + "\n\n"

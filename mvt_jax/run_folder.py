@@ -141,11 +141,17 @@ def train_ppo(folder: Path, name: str, env, cfg, out: Path, seed: int) -> Path:
     return policy
 
 
-def write_report(folder: Path, head: str, shown: tuple[str, ...], timing: str) -> Path:
-    """report.md, the same layout for every task: `head` (the task's tables and the figures it
-    places itself, `shown`), every other figure in figures/, the stages' wall time, and last the
-    rollout GIFs eval.py drew (show_rollouts_in_report rewrites that section alone)."""
-    report = Path(folder) / "report.md"
+def write_report(
+    folder: Path, subtitle: str, summary: str, body: str, shown: tuple[str, ...], timing: str
+) -> Path:
+    """report.md, the same layout for every task: the run's name and `subtitle`, the dataset
+    `summary` (a bullet a line), `body` (the task's tables and the figures it places itself,
+    `shown`), every other figure in figures/, the stages' wall time, and last the rollout GIFs
+    eval.py drew (show_rollouts_in_report rewrites that section alone)."""
+    folder = Path(folder)
+    report = folder / "report.md"
+    dataset = "\n".join(f"- {line}" for line in summary.splitlines())
+    head = f"# {folder.name}\n\n{subtitle}\n\n## Dataset\n\n{dataset}\n\n{body}"
     training = viz.figure_section(folder, "Training curves", shown)
     files.write_text(report, head + training + timing + "\n" + viz.rollout_section(folder))
     print(f"wrote {report}")
