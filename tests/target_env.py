@@ -42,7 +42,10 @@ class TargetEnv(Env):
 # seed 0 at -2.6 with other XLA CPU emitters); at 1e-3 seed 5 ended at -0.74 and, run as two
 # phases (late_learning_rate 3e-4 from half way), seed 2 fell from -0.17 to -7.4 at 20k steps
 # and stayed. With the gradient's norm clipped at 1.0 (as in the group presets) seeds 0-5 end
-# at -0.01 to -0.11 in one phase and -0.01 to -0.29 in two (session 37).
+# at -0.01 to -0.11 in one phase and -0.01 to -0.29 in two (session 37) on jax 0.10.2; on jax
+# 0.11.2 (the GPU machine's) seed 0 still fell, -0.34 -> -1.34, its policy flat below t = -0.3.
+# At 5e-4, seeds 0-7 end at -0.02 to -0.23 on jax 0.10.2 and 0.11.2 (0-5 on 0.12.1), each policy
+# rising with t and within 0.35 of it (session 40).
 TINY = ppo.PPOConfig(
     observation="privileged",
     num_timesteps=40_000,
@@ -52,7 +55,7 @@ TINY = ppo.PPOConfig(
     batch_size=32,
     num_minibatches=4,
     num_updates_per_batch=4,
-    learning_rate=1e-3,
+    learning_rate=5e-4,
     max_grad_norm=1.0,
     num_evals=3,
     num_eval_envs=16,

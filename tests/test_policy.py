@@ -221,9 +221,9 @@ def test_a_late_learning_rate_trains_a_second_phase_from_the_first_one_s_checkpo
     resumed from the first one's checkpoint (saved under checkpoints/from-<N>/), and the policy
     still solves the trivial task."""
     cfg = dataclasses.replace(TINY, late_learning_rate=3e-4, late_from=0.5)
-    assert ppo.phase(cfg, 0) == (20_000, 1e-3)
+    assert ppo.phase(cfg, 0) == (20_000, TINY.learning_rate)
     assert ppo.phase(cfg, 20_480) == (40_000, 3e-4)
-    assert ppo.phase(TINY, 0) == (40_000, 1e-3)
+    assert ppo.phase(TINY, 0) == (40_000, TINY.learning_rate)
     records = []
     ppo.train(TargetEnv(), cfg, tmp_path, seed=0, log=records.append)
     steps = [r["step"] for r in records]
