@@ -38,14 +38,9 @@ class TargetEnv(Env):
 
 
 # PPO small enough for CPU tests that still learns the task (reward -13 -> about 0 per episode).
-# Unclipped it learned, then fell back on some seeds: at 3e-3 seed 2 of 0-2 ended at -6.8 (and
-# seed 0 at -2.6 with other XLA CPU emitters); at 1e-3 seed 5 ended at -0.74 and, run as two
-# phases (late_learning_rate 3e-4 from half way), seed 2 fell from -0.17 to -7.4 at 20k steps
-# and stayed. With the gradient's norm clipped at 1.0 (as in the group presets) seeds 0-5 end
-# at -0.01 to -0.11 in one phase and -0.01 to -0.29 in two (session 37) on jax 0.10.2; on jax
-# 0.11.2 (the GPU machine's) seed 0 still fell, -0.34 -> -1.34, its policy flat below t = -0.3.
-# At 5e-4, seeds 0-7 end at -0.02 to -0.23 on jax 0.10.2 and 0.11.2 (0-5 on 0.12.1), each policy
-# rising with t and within 0.35 of it (session 40).
+# Faster settings learned and then fell back on some seeds or XLA versions (3e-3, and 1e-3 even
+# with the gradient clipped); at 5e-4 with clipping at 1.0, seeds 0-7 end at -0.02 to -0.23 on
+# jax 0.10.2 and 0.11.2, each policy within 0.35 of its target (RESULTS.md, sessions 36-40).
 TINY = ppo.PPOConfig(
     observation="privileged",
     num_timesteps=40_000,
