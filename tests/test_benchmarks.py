@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -231,6 +232,28 @@ def test_peg_pretrain_throughput_runs_and_its_peer_is_the_same_network(tmp_path)
     else:
         assert row["pytorch_eager_same_parameter_count"], row
         assert row["pytorch_eager_samples_per_s"] > 0 and row["ours_speedup_vs_pytorch_eager"] > 0
+
+
+def test_device_scaling_measures_each_device_count_in_its_own_process(tmp_path):
+    """Weak scaling: a child process per device count (forced host devices on CPU), each training
+    the peg representation's step on the same share of samples per device."""
+    result = _run(
+        "device_scaling.py",
+        *("--devices", "1", "2", "--work", "pretrain", "--pretrain-batch", "2", "--steps", "1"),
+        tmp_path=tmp_path,
+    )
+    assert result["platform"] == "cpu"
+    rows = result["rows"]
+    assert all("error" not in row for row in rows), rows
+    assert [(r["work"], r["devices"], r["batch"]) for r in rows] == [
+        ("pretrain", 1, 2),
+        ("pretrain", 2, 4),
+    ]
+    one, two = rows
+    assert one["speedup"] == 1.0 and two["speedup"] == two["rate"] / one["rate"]
+    assert two["efficiency"] == pytest.approx(two["speedup"] / 2)
+    assert all(r["samples_per_s"] > 0 and r["compile_s"] > 0 for r in rows)
+    assert all(np.isfinite(r["loss"]) for r in rows)
 
 
 def test_peg_privileged_ppo_trains_and_scores_beside_the_heuristic(tmp_path):
