@@ -256,6 +256,23 @@ def test_device_scaling_measures_each_device_count_in_its_own_process(tmp_path):
     assert all(np.isfinite(r["loss"]) for r in rows)
 
 
+def test_peg_heuristic_success_scores_aim_angles_as_policies_of_one_program(tmp_path):
+    """Two aim angles are two policies on the same worlds: with no aim error they are the same
+    heuristic, so their rates must be equal."""
+    result = _run(
+        "peg_heuristic_success.py",
+        *("--worlds", "4", "--steps", "40", "--aim-angle", "0", "90"),
+        tmp_path=tmp_path,
+    )
+    rows = result["rows"]
+    assert [(r["shape"], r["aim_angle"]) for r in rows] == [("square", 0.0), ("square", 90.0)]
+    rates = ("success_at_end", "ever_inserted", "median_first_success_step", "inserted_by_step")
+    assert all(rows[0][k] == rows[1][k] for k in rates), rows
+    by_step = rows[0]["inserted_by_step"]
+    assert len(by_step) == 40 and rows[0]["success_at_end"] == by_step[-1]
+    assert rows[0]["ever_inserted"] >= max(by_step) >= 0.5  # the heuristic inserts in 40 steps
+
+
 def test_peg_privileged_ppo_trains_and_scores_beside_the_heuristic(tmp_path):
     result = _run(
         "peg_privileged_ppo.py",
