@@ -180,12 +180,18 @@ PRESETS = {
     ),
     # The one-command GPU pipeline (issue 4: data, VAE, PPO, evaluation in minutes): 64x64, 4x the
     # report's data, the joint VAE with the settings that learn (0.85 of perfect at 60 epochs on
-    # an H200, RESULTS.md session 7), PPO on its latent at 4,096 envs.
+    # an H200, RESULTS.md session 7), PPO on its latent at 4,096 envs. The vector action head:
+    # PPO on its latent scored 0.94 / 0.97 / 0.98 of perfect over PPO seeds 0-2 (0.95-0.96 over
+    # 50 runs) against the angle head's 0.87-0.90 (RESULTS.md, sessions 20 and 42).
     "gpu": lambda: _preset(
         "gpu",
         data=group_data.GroupDataConfig(num_runs=400, zero_action_target=2000),
         study=group_study.StudyConfig(
-            models=("vae1",), epochs=60, batch_size=256, **_LEARNING_STUDY
+            models=("vae1",),
+            epochs=60,
+            batch_size=256,
+            vae=VAEConfig(action_head="vector"),
+            **_LEARNING_STUDY,
         ),
         ppo=_GPU_PPO,
     ),
