@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -51,6 +53,15 @@ def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
     assert "| cnn |" in report and "| ppo | " in report  # the scores and where the time went
     drawn = [f"figures/{path.name}" for path in (run / "figures").glob("*.png")]
     assert all(f"]({name})" in report for name in drawn), drawn  # the report shows every figure
+    # benchmarks/preset_wall_time.py's row reads this folder: its stage times and scores.
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import preset_wall_time
+
+    seconds = preset_wall_time.stage_seconds(run)
+    assert {f"seconds/{stage}" for stage in (*pipeline.STAGES, "total")} <= set(seconds)
+    assert all(v > 0 for v in seconds.values()), seconds
+    ratios = {f"score/{name}": row["ratio_to_perfect"] for name, row in rows.items()}
+    assert preset_wall_time.scores(run) == ratios and ratios["score/perfect"] == 1.0
     # A second run on the same folder reuses every finished stage.
     assert train_cli.main(argv) == 0
     out = capsys.readouterr().out
