@@ -1,6 +1,7 @@
 """Run every benchmark script, append their numbers to RESULTS.md and draw the scaling plot.
 
   python benchmarks/run_all.py [--profile cpu|gpu] [--only NAME ...] [--out DIR] [--no-append]
+  python benchmarks/run_all.py --plot A.json B.json ... [--figure PATH]   # draw only
 
 Each script runs in its own process (so one compile cache or OOM does not bleed into the next)
 with the profile's arguments and `--json`; a script that fails is reported with its exit status
@@ -8,7 +9,9 @@ and the tail of its output, and the others still run. Then, unless --no-append, 
 script goes to the end of RESULTS.md: date, device, jax / mujoco versions, the exact command, a
 table of every row (compile and run times as the script reports them, apart). Finally
 `scaling.png` in --out: throughput (every `*_per_s` column) and peak accelerator memory against
-the number of worlds, log-log, one panel per script that sweeps worlds.
+the number of worlds, log-log, one panel per script that sweeps worlds. `--plot` draws it from
+JSON files measured before (benchmarks/measured/ keeps the GPU ones), so a sweep the device time
+of one session cannot hold is drawn whole from several calls.
 
 The `cpu` profile is sized to finish in minutes on a laptop (it checks that everything runs, its
 speeds are not the project's figures); `gpu` is the sweep the goals are stated for.
@@ -23,6 +26,8 @@ import shlex
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -137,28 +142,59 @@ def markdown_section(result: dict, versions: str) -> str:
     return "\n".join(lines)
 
 
+def _is_peer(rows: list[dict], key: str) -> bool:
+    """A peer measured once per call at its own batch size (C MuJoCo, OpenGL) repeats one value
+    in every row of that call: constant within each call (rows' `_source`, one call unless
+    merged by load_results), over at least two batch sizes in one of them."""
+    calls: dict[int, list[dict]] = {}
+    for row in rows:
+        calls.setdefault(row.get("_source", 0), []).append(row)
+    constant = all(len({r[key] for r in call}) == 1 for call in calls.values())
+    return constant and any(len({r["worlds"] for r in call}) > 1 for call in calls.values())
+
+
 def _series(rows: list[dict], keys: list[str]) -> list[tuple[str, list, bool]]:
     """(label, [(worlds, value)], fixed) per key and curve (GROUP_KEYS) of a sweep. A peer
-    measured once at its own batch size (C MuJoCo, OpenGL) repeats one value in every row: it is
-    `fixed`, drawn once per key and setting as a level line, not as a curve."""
+    (_is_peer) is `fixed`: drawn once per key and setting as a level line at its median over
+    the calls that measured it, not as a curve."""
     groups = sorted({tuple((k, row[k]) for k in GROUP_KEYS if k in row) for row in rows}, key=str)
     series, levels = [], set()
     for key in keys:
         for group in groups:
-            sel = [r for r in rows if all(r.get(k) == v for k, v in group)]
-            pts = [(r["worlds"], r[key]) for r in sel if r.get(key)]
-            if not pts:
+            sel = [r for r in rows if all(r.get(k) == v for k, v in group) and r.get(key)]
+            if not sel:
                 continue
-            fixed = len(pts) > 1 and len({v for _, v in pts}) == 1
+            pts = sorted((r["worlds"], r[key]) for r in sel)
+            fixed = _is_peer(sel, key)
             if fixed:  # the same peer copied into each curve's rows: one line per scene/size
                 setting = tuple(kv for kv in group if kv[0] not in ("images", "encoder"))
                 if (key, setting) in levels:
                     continue
                 levels.add((key, setting))
                 group = setting
+                per_call = {r.get("_source", 0): r[key] for r in sel}
+                level = float(np.median(list(per_call.values())))
+                pts = [(w, level) for w, _ in pts]
             label = key.removesuffix("_per_s") + "".join(f" {k}={v}" for k, v in group)
             series.append((label, pts, fixed))
     return series
+
+
+def load_results(paths: list[Path]) -> list[dict]:
+    """Scripts' --json files (or run_all's all.json) as one result per benchmark and device,
+    rows of several calls concatenated and tagged with their call (`_source`), so a sweep
+    measured over several calls (a device machine lent for minutes at a time) is drawn as one."""
+    merged: dict[tuple, dict] = {}
+    calls = 0
+    for path in paths:
+        loaded = json.loads(Path(path).read_text())
+        for result in loaded if isinstance(loaded, list) else [loaded]:
+            key = (result["benchmark"], result.get("device", ""))
+            into = merged.setdefault(key, {**result, "rows": [], "calls": 0})
+            into["rows"] += [{**row, "_source": calls} for row in result.get("rows", [])]
+            into["calls"] += 1
+            calls += 1
+    return list(merged.values())
 
 
 def scaling_figure(results: list[dict], path: Path) -> Path | None:
@@ -204,7 +240,8 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
                 va="center",
                 transform=axes[1][col].transAxes,
             )
-        top.set_title(f"{result['benchmark']}\n{result.get('device', '')}", fontsize=8)
+        calls = f", {result['calls']} calls" if result.get("calls", 1) > 1 else ""
+        top.set_title(f"{result['benchmark']}\n{result.get('device', '')}{calls}", fontsize=8)
         # The legend gets a panel of its own: over the curves it hid them (and the title).
         handles, labels = top.get_legend_handles_labels()
         legend.axis("off")
@@ -240,7 +277,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", type=Path, default=HERE / "RESULTS.md")
     parser.add_argument("--no-append", action="store_true", help="do not touch RESULTS.md")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per script")
+    parser.add_argument(
+        "--plot",
+        nargs="+",
+        type=Path,
+        metavar="JSON",
+        help="run nothing: draw the scaling plot from these --json files (or all.json), rows of "
+        "one benchmark and device measured over several calls drawn together",
+    )
+    parser.add_argument("--figure", type=Path, help="the plot's path (default: OUT/scaling.png)")
     args = parser.parse_args(argv)
+    figure_path = args.figure or args.out / "scaling.png"
+    if args.plot:
+        missing = [str(p) for p in args.plot if not p.exists()]
+        if missing:
+            parser.error(f"no such files: {missing}")
+        figure = scaling_figure(load_results(args.plot), figure_path)
+        print(f"[run_all] wrote {figure}" if figure else "[run_all] no sweep over worlds to draw")
+        return 0 if figure else 1
     scripts = PROFILES[args.profile]
     if args.only:
         wanted = {n if n.endswith(".py") else n + ".py" for n in args.only}
@@ -258,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.results, "a") as f:
             f.write(text)
         print(f"[run_all] appended {len(results)} sections to {args.results}")
-    figure = scaling_figure(results, args.out / "scaling.png")
+    figure = scaling_figure(results, figure_path)
     if figure:
         print(f"[run_all] wrote {figure}")
     failed = [r["benchmark"] for r in results if "failed" in r]

@@ -179,6 +179,36 @@ def test_the_scaling_plot_draws_a_peer_measured_once_as_one_level_line():
     assert len(series) == 6
 
 
+def test_run_all_plots_a_sweep_measured_over_several_calls_as_one(tmp_path):
+    """--plot: rows of one benchmark and device from several --json files make one panel; a
+    peer constant within each call (measured once per call) is one level line at its median."""
+    sys.path.insert(0, str(BENCHMARKS))
+    import run_all
+
+    def call(name, device, rows):
+        path = tmp_path / name
+        path.write_text(json.dumps({"benchmark": "b", "device": device, "rows": rows}))
+        return path
+
+    big = call("a.json", "gpu x1", [{"worlds": 16, "ours_per_s": 160, "c_per_s": 7}])
+    small = [{"worlds": w, "ours_per_s": 10 * w, "c_per_s": 5} for w in (4, 8)]
+    paths = [big, call("b.json", "gpu x1", small), call("c.json", "other", small)]
+    results = run_all.load_results(paths)
+    assert [(r["device"], r["calls"], len(r["rows"])) for r in results] == [
+        ("gpu x1", 2, 3),
+        ("other", 1, 2),
+    ]
+    series = {
+        label: (pts, fixed)
+        for label, pts, fixed in run_all._series(results[0]["rows"], ["ours_per_s", "c_per_s"])
+    }
+    assert series["ours"] == ([(4, 40), (8, 80), (16, 160)], False)
+    assert series["c"] == ([(4, 6.0), (8, 6.0), (16, 6.0)], True)  # median of the calls' 7 and 5
+    figure = tmp_path / "plot.png"
+    assert run_all.main(["--plot", *map(str, paths), "--figure", str(figure)]) == 0
+    assert figure.stat().st_size > 0
+
+
 def test_run_all_reports_a_failed_script_instead_of_hiding_it():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import run_all
