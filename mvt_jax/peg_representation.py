@@ -310,7 +310,9 @@ def train(
     on_device = {k: jnp.asarray(data[k]) for k in (*BATCH_KEYS, *INDEX_KEYS) if k in data}
     key = jax.random.PRNGKey(cfg.seed)
     sample = jax.tree.map(jnp.asarray, batch_of(data, train_index[:2], pairs))
-    params = model.init(key, sample, key)["params"]
+    # Jitted, as init_params: eager, this init compiled op by op for 28.3 s on 2 CPU cores
+    # against 16.7 s as one program (the same values bit for bit).
+    params = jax.jit(model.init)(key, sample, key)["params"]
     loss_fn = representation_loss(model, cfg.weights)
     optimizer = optax.adam(cfg.learning_rate)
 
@@ -326,7 +328,7 @@ def train(
     epoch_fn = make_epoch(loss_fn, optimizer, step=step)
     evaluate = make_evaluate(model, loss_fn)
     state = sharding.replicate(
-        TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), key), mesh
+        TrainState(params, jax.jit(optimizer.init)(params), jnp.zeros((), jnp.int32), key), mesh
     )
     rng = np.random.default_rng(cfg.seed)
     best, history, first_epoch = np.inf, [], 0

@@ -361,7 +361,9 @@ def fit(
             mesh=mesh,
             augment=augment,
         )
-        state = TrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32), phase_key)
+        # The optimiser's state jitted too: eager, each leaf's zeros compile apart.
+        opt_state = jax.jit(optimizer.init)(params)
+        state = TrainState(params, opt_state, jnp.zeros((), jnp.int32), phase_key)
         best_value, best_params, first_epoch = np.inf, params, 0
         if resumed is not None:
             saved, arrays = resumed
