@@ -211,6 +211,9 @@ def vae_figures(
     `traversal_samples` images), the others at the mean, decoded image with its predicted action
     under it. Centred on the data, not on z = 0: with the small KL weight that lets z carry the
     scene, the data's latents sit far from the prior's centre, where the decoder draws nothing."""
+    import functools
+
+    import jax
     import jax.numpy as jnp
 
     from mvt_jax import group_study
@@ -221,9 +224,13 @@ def vae_figures(
     total = len(arrays["image"])
     picks = np.random.default_rng(1).choice(total, max(count, min(traversal_samples, total)), False)
     sample = arrays["image"][picks].astype(np.float32) / 255.0
-    latents = np.asarray(model.apply(params, jnp.asarray(sample), method=VAE.encode))
+    # Jitted, as the inits: eager, each pass compiled its layers op by op (the `quick` VAE's
+    # figures: 9.6-11.1 s eager, 6.4-6.8 s jitted on 2 CPU cores, RESULTS.md session 42).
+    encode = jax.jit(functools.partial(model.apply, method=VAE.encode))
+    decode = jax.jit(functools.partial(model.apply, method=VAE.decode))
+    latents = np.asarray(encode(params, jnp.asarray(sample)))
     originals = sample[:count]
-    recon, _ = model.apply(params, jnp.asarray(latents[:count]), method=VAE.decode)
+    recon, _ = decode(params, jnp.asarray(latents[:count]))
     fig, axes = plt.subplots(2, count, figsize=(1.6 * count, 3.4))
     for i in range(count):
         axes[0, i].imshow(originals[i])
@@ -236,7 +243,7 @@ def vae_figures(
 
     grid, values = traversal_grid(latents)
     dims = latents.shape[-1]
-    images, actions = model.apply(params, jnp.asarray(grid.reshape(-1, dims)), method=VAE.decode)
+    images, actions = decode(params, jnp.asarray(grid.reshape(-1, dims)))
     images = np.clip(np.asarray(images), 0, 1).reshape(dims, len(values), *images.shape[1:])
     actions = np.asarray(actions).reshape(dims, len(values))
     fig, axes = plt.subplots(dims, len(values), figsize=(1.2 * len(values), 1.35 * dims))
