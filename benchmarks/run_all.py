@@ -23,11 +23,10 @@ import argparse
 import datetime
 import json
 import shlex
+import statistics
 import subprocess
 import sys
 from pathlib import Path
-
-import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -142,20 +141,24 @@ def markdown_section(result: dict, versions: str) -> str:
     return "\n".join(lines)
 
 
-def _is_peer(rows: list[dict], key: str) -> bool:
-    """A peer measured once per call at its own batch size (C MuJoCo, OpenGL) repeats one value
-    in every row of that call: constant within each call (rows' `_source`, one call unless
-    merged by load_results), over at least two batch sizes in one of them."""
+def _peer_level(rows: list[dict], key: str) -> float | None:
+    """The level of a peer measured once per call at its own batch size (C MuJoCo, OpenGL),
+    which repeats one value in every row of that call: its median over the calls (rows'
+    `_source`, one call unless merged by load_results); None when `key` is not such a peer
+    (not constant within a call, or no call spanning two batch sizes)."""
     calls: dict[int, list[dict]] = {}
     for row in rows:
         calls.setdefault(row.get("_source", 0), []).append(row)
-    constant = all(len({r[key] for r in call}) == 1 for call in calls.values())
-    return constant and any(len({r["worlds"] for r in call}) > 1 for call in calls.values())
+    values = [{r[key] for r in call} for call in calls.values()]
+    spans = any(len({r["worlds"] for r in call}) > 1 for call in calls.values())
+    if not spans or any(len(v) > 1 for v in values):
+        return None
+    return float(statistics.median(v.pop() for v in values))
 
 
 def _series(rows: list[dict], keys: list[str]) -> list[tuple[str, list, bool]]:
     """(label, [(worlds, value)], fixed) per key and curve (GROUP_KEYS) of a sweep. A peer
-    (_is_peer) is `fixed`: drawn once per key and setting as a level line at its median over
+    (_peer_level) is `fixed`: drawn once per key and setting as a level line at its median over
     the calls that measured it, not as a curve."""
     groups = sorted({tuple((k, row[k]) for k in GROUP_KEYS if k in row) for row in rows}, key=str)
     series, levels = [], set()
@@ -165,15 +168,14 @@ def _series(rows: list[dict], keys: list[str]) -> list[tuple[str, list, bool]]:
             if not sel:
                 continue
             pts = sorted((r["worlds"], r[key]) for r in sel)
-            fixed = _is_peer(sel, key)
+            level = _peer_level(sel, key)
+            fixed = level is not None
             if fixed:  # the same peer copied into each curve's rows: one line per scene/size
                 setting = tuple(kv for kv in group if kv[0] not in ("images", "encoder"))
                 if (key, setting) in levels:
                     continue
                 levels.add((key, setting))
                 group = setting
-                per_call = {r.get("_source", 0): r[key] for r in sel}
-                level = float(np.median(list(per_call.values())))
                 pts = [(w, level) for w, _ in pts]
             label = key.removesuffix("_per_s") + "".join(f" {k}={v}" for k, v in group)
             series.append((label, pts, fixed))

@@ -225,27 +225,31 @@ def vae_figures(
     picks = np.random.default_rng(1).choice(total, max(count, min(traversal_samples, total)), False)
     sample = arrays["image"][picks].astype(np.float32) / 255.0
     # Jitted, as the inits: eager, each pass compiled its layers op by op (the `quick` VAE's
-    # figures: 9.6-11.1 s eager, 6.4-6.8 s jitted on 2 CPU cores, RESULTS.md session 42).
+    # figures: 9.6-11.1 s eager, 5.6-6.0 s jitted on 2 CPU cores, RESULTS.md session 42). One
+    # decoder pass for the reconstructions and the traversal grid: one compile, not two.
     encode = jax.jit(functools.partial(model.apply, method=VAE.encode))
     decode = jax.jit(functools.partial(model.apply, method=VAE.decode))
     latents = np.asarray(encode(params, jnp.asarray(sample)))
+    grid, values = traversal_grid(latents)
+    dims = latents.shape[-1]
+    decoded, actions = decode(
+        params, jnp.asarray(np.concatenate([latents[:count], grid.reshape(-1, dims)]))
+    )
+    decoded, actions = np.clip(np.asarray(decoded), 0, 1), np.asarray(actions)
+    recon, images, actions = decoded[:count], decoded[count:], actions[count:]
     originals = sample[:count]
-    recon, _ = decode(params, jnp.asarray(latents[:count]))
     fig, axes = plt.subplots(2, count, figsize=(1.6 * count, 3.4))
     for i in range(count):
         axes[0, i].imshow(originals[i])
-        axes[1, i].imshow(np.clip(np.asarray(recon[i]), 0, 1))
+        axes[1, i].imshow(recon[i])
         axes[0, i].set_title(f"a = {arrays['action'][picks[i]]:+.2f}", fontsize=8)
         for row in (0, 1):
             axes[row, i].axis("off")
     fig.suptitle(f"{name}: originals (top) and reconstructions from the mean latent (bottom)")
     recon_path = save_figure(fig, folder / f"{name}_reconstructions.png")
 
-    grid, values = traversal_grid(latents)
-    dims = latents.shape[-1]
-    images, actions = decode(params, jnp.asarray(grid.reshape(-1, dims)))
-    images = np.clip(np.asarray(images), 0, 1).reshape(dims, len(values), *images.shape[1:])
-    actions = np.asarray(actions).reshape(dims, len(values))
+    images = images.reshape(dims, len(values), *images.shape[1:])
+    actions = actions.reshape(dims, len(values))
     fig, axes = plt.subplots(dims, len(values), figsize=(1.2 * len(values), 1.35 * dims))
     axes = np.atleast_2d(axes)
     for d in range(dims):
