@@ -113,48 +113,6 @@ def test_ppo_learns_the_trivial_task(trained):
     assert train[0][1] < -5.0 and train[-1][1] > -3.0, train
 
 
-def test_staggered_starts_cut_each_env_s_first_episode_at_its_own_step():
-    """brax resets every env at once, so without ppo.stagger_starts their episodes end together;
-    with it a training env whose step count starts at k is cut after episode_length - k steps,
-    then every episode_length. brax's evaluation env keeps whole episodes."""
-    length, n = 5, 64
-    wrap = dict(episode_length=length, action_repeat=1, randomization_fn=None)
-    env = ppo._wrap_for_training(TargetEnv(), stagger=True, **wrap)
-    state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), n))
-    offsets = np.asarray(state.info["steps"]).astype(int)
-    assert sorted(set(offsets.tolist())) == list(range(length))  # 64 draws: every start seen
-    step = jax.jit(env.step)
-    dones = []
-    for _ in range(2 * length):
-        state = step(state, jnp.zeros((n, 1)))
-        dones.append(np.asarray(state.done))
-    dones = np.stack(dones)  # [step, env]
-    np.testing.assert_array_equal(dones.argmax(axis=0) + 1, length - offsets)
-    np.testing.assert_array_equal(dones.sum(axis=0), 2)  # then a whole episode each
-    for unstaggered in (
-        ppo._wrap_for_training(TargetEnv(), stagger=False, **wrap),
-        ppo._wrap_for_training(ppo._EvaluationEnv(TargetEnv()), stagger=True, **wrap),
-    ):
-        reset = jax.jit(unstaggered.reset)(jax.random.split(jax.random.PRNGKey(0), n))
-        np.testing.assert_array_equal(np.asarray(reset.info["steps"]), 0)
-
-
-def test_ppo_with_staggered_starts_staggers_training_only_and_learns(tmp_path, monkeypatch):
-    original, made = ppo._wrap_for_training, []
-
-    def spy(env, stagger, **wrap_args):  # what brax gets for its training and evaluation envs
-        wrapped = original(env, stagger, **wrap_args)
-        made.append(type(wrapped).__name__)
-        return wrapped
-
-    monkeypatch.setattr(ppo, "_wrap_for_training", spy)
-    records = []
-    cfg = dataclasses.replace(TINY, stagger_starts=True)
-    ppo.train(TargetEnv(), cfg, tmp_path, log=records.append)
-    assert sorted(made) == ["AutoResetWrapper", "StaggeredStarts"], made  # evaluation, training
-    assert evaluations(records)[-1]["eval/episode_reward"] > -2.0
-
-
 def test_the_reward_curve_draws_evaluations_and_training_episodes(trained, tmp_path):
     from mvt_jax import viz
 

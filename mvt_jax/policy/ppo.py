@@ -23,8 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
-from brax.envs.base import Env, State, Wrapper
-from brax.envs.wrappers import training as brax_training
+from brax.envs.base import Env, State
 from brax.training.acme import running_statistics
 from brax.training.agents.ppo import checkpoint as ppo_checkpoint
 from brax.training.agents.ppo import networks as ppo_networks
@@ -80,13 +79,6 @@ class PPOConfig:
     late_learning_rate: float = 0.0
     late_from: float = 0.75
     entropy_cost: float = 1e-3
-    # True starts each training env's first episode at a random step in [0, episode_length), so
-    # episodes end (are cut) at different times from then on. brax resets every env at once, so
-    # otherwise all envs stay in step, and a batch of one unroll (num_envs * unroll_length =
-    # batch_size * num_minibatches * unroll_length) holds one 10-step slice of the episode. The
-    # peg `gpu` preset is such a batch: there PPO on privileged state fell from the start's
-    # reward and never rose (RESULTS.md, session 43). Brax's evaluations keep whole episodes.
-    stagger_starts: bool = False
     discounting: float = 0.9
     normalize_observations: bool = True
     policy_layers: tuple[int, ...] = (64, 64)
@@ -333,43 +325,6 @@ def phase(cfg: PPOConfig, done_steps: int) -> tuple[int, float]:
     return cfg.num_timesteps, cfg.learning_rate
 
 
-class StaggeredStarts(Wrapper):
-    """Over brax's training wrappers (EpisodeWrapper's step count `info["steps"]`, which its
-    AutoResetWrapper zeroes when an episode ends): reset sets each env's count to a random step
-    in [0, episode_length), so its first episode is cut that much sooner and the envs' episodes
-    stay out of step. The env's own state (its step count in userdata) starts from zero as
-    always: only where brax cuts the episode changes."""
-
-    def __init__(self, env, episode_length: int):
-        super().__init__(env)
-        self.episode_length = episode_length
-
-    def reset(self, rng: jax.Array) -> State:
-        state = self.env.reset(rng)
-        # one key per env (rng is batched over envs here), folded so reset's own draws differ
-        keys = jnp.reshape(rng, (-1, rng.shape[-1]))
-        offsets = jax.vmap(
-            lambda k: jax.random.randint(jax.random.fold_in(k, 1), (), 0, self.episode_length)
-        )(keys)
-        steps = state.info["steps"]
-        state.info["steps"] = jnp.reshape(offsets, steps.shape).astype(steps.dtype)
-        return state
-
-
-class _EvaluationEnv(Wrapper):
-    """The env as brax's evaluator sees it: marks it so `_wrap_for_training` leaves its episodes
-    whole (brax wraps the training and the evaluation env with the same function)."""
-
-
-def _wrap_for_training(env, stagger: bool, **wrap_args):
-    """brax's own training wrappers (episodes, vmap, auto-reset), then StaggeredStarts over the
-    training env when `stagger`."""
-    wrapped = brax_training.wrap(env, **wrap_args)
-    if stagger and not isinstance(env, _EvaluationEnv):
-        return StaggeredStarts(wrapped, wrap_args["episode_length"])
-    return wrapped
-
-
 class NothingToEvaluate(Env):
     """The eval env handed to brax when ppo.run_evals is off. brax 0.14.2 builds its Evaluator
     either way, and the Evaluator resets its env once when built (acting.Evaluator.__init__),
@@ -425,8 +380,7 @@ def _brax_train(env, cfg, folder, seed, done_steps, target, learning_rate, resto
         num_evals=cfg.num_evals,
         num_eval_envs=cfg.num_eval_envs,
         run_evals=cfg.run_evals,
-        eval_env=_EvaluationEnv(env) if cfg.run_evals else NothingToEvaluate(env.action_size),
-        wrap_env_fn=functools.partial(_wrap_for_training, stagger=cfg.stagger_starts),
+        eval_env=None if cfg.run_evals else NothingToEvaluate(env.action_size),
         log_training_metrics=cfg.training_curve_points > 0,
         # brax logs every training step when this is 0 or None
         training_metrics_steps=(target - done_steps) // max(cfg.training_curve_points, 1),
