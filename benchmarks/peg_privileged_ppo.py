@@ -3,6 +3,7 @@
   python benchmarks/peg_privileged_ppo.py --timesteps 300000 --envs 64      # ~16 min on 2 CPU cores
   python benchmarks/peg_privileged_ppo.py --timesteps 640 --envs 4 --evals 0 --worlds 2 --steps 5
   python benchmarks/peg_privileged_ppo.py --hole-error 4     # the hole known to ~4 mm, not exactly
+  python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --no-normalize  # raw obs
 
 brax PPO (mvt_jax.policy.ppo, the pipeline's trainer, peg PPO defaults: 100-step episodes,
 discount 0.97) on `privileged_state` with images off, then the trained policy and the scripted
@@ -75,6 +76,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--hole-error", type=float, default=0.0, help="mm, std of each world's hole belief error"
     )
+    parser.add_argument(
+        "--no-normalize",
+        action="store_true",
+        help="ppo.normalize_observations=False (brax's running normaliser off)",
+    )
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     head = header("peg_privileged_ppo", **{k: v for k, v in vars(args).items() if k != "json"})
@@ -96,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         num_evals=max(args.evals, 1),
         num_eval_envs=min(args.envs, 32),
         run_evals=args.evals > 0,
+        normalize_observations=not args.no_normalize,
     )
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
