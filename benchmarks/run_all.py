@@ -153,7 +153,7 @@ def _peer_level(rows: list[dict], key: str) -> float | None:
     spans = any(len({r["worlds"] for r in call}) > 1 for call in calls.values())
     if not spans or any(len(v) > 1 for v in values):
         return None
-    return float(statistics.median(v.pop() for v in values))
+    return float(statistics.median(next(iter(v)) for v in values))
 
 
 def _series(rows: list[dict], keys: list[str]) -> list[tuple[str, list, bool]]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import matplotlib
@@ -211,8 +212,6 @@ def vae_figures(
     `traversal_samples` images), the others at the mean, decoded image with its predicted action
     under it. Centred on the data, not on z = 0: with the small KL weight that lets z carry the
     scene, the data's latents sit far from the prior's centre, where the decoder draws nothing."""
-    import functools
-
     import jax
     import jax.numpy as jnp
 
