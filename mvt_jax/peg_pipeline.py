@@ -118,6 +118,11 @@ class PegTrainConfig:
     GROWABLE: ClassVar[tuple[str, ...]] = ("representations",)
     policies: tuple[str, ...] = ("latent", "privileged")  # PEG_POLICIES; () skips PPO
     ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: peg_ppo_config())
+    # The privileged policy's own ppo.num_minibatches (0: the same as ppo's): with one 10-step
+    # unroll of each of 2,048 envs per iteration it fell from 70 to ~5 eval reward and stayed
+    # low, where 8 unrolls per env per iteration (64 minibatches of 256) inserted every peg
+    # (RESULTS.md, session 44); the latent policy learned at the former (93.8%, session 43).
+    privileged_num_minibatches: int = 0
     eval: PegEvalConfig = dataclasses.field(default_factory=PegEvalConfig)
 
     def validate(self) -> None:
@@ -149,8 +154,13 @@ class PegTrainConfig:
         require(len(self.representations) >= 1, "representations needs at least one entry")
         unknown = [p for p in self.policies if p not in PEG_POLICIES]
         require(not unknown, f"policies: unknown {unknown}; the peg task has {PEG_POLICIES}")
-        if self.policies:
-            self.ppo.validate()
+        require(
+            self.privileged_num_minibatches >= 0,
+            f"privileged_num_minibatches must be >= 0 (0: ppo's), got "
+            f"{self.privileged_num_minibatches}",
+        )
+        for name in policy_names(self):
+            policy_ppo_config(self, name).validate()
         self.eval.validate()
 
 
@@ -264,6 +274,9 @@ PRESETS = {
             num_evals=10,
             num_eval_envs=256,
         ),
+        # 8 unrolls of each env per iteration (163,840 steps) for the privileged policy; on an
+        # H200 it reached 872 eval reward by 983k steps and inserted 256 of 256 (session 44).
+        privileged_num_minibatches=64,
         eval=PegEvalConfig(episodes=1024, steps=100),
     ),
 }
@@ -443,8 +456,10 @@ def stage_ppo(folder: Path, cfg: PegTrainConfig, representations: dict[str, Path
 
 def policy_ppo_config(cfg: PegTrainConfig, name: str) -> ppo.PPOConfig:
     """The PPO config the policy `name` trains with."""
-    kind = "privileged" if name == "ppo-privileged" else "latent"
-    return dataclasses.replace(cfg.ppo, observation=kind)
+    if name == "ppo-privileged":
+        minibatches = cfg.privileged_num_minibatches or cfg.ppo.num_minibatches
+        return dataclasses.replace(cfg.ppo, observation="privileged", num_minibatches=minibatches)
+    return dataclasses.replace(cfg.ppo, observation="latent")
 
 
 def success_rates(

@@ -139,6 +139,7 @@ def test_eval_scores_a_peg_run_and_writes_a_gif(peg_run, capsys):
         ("policies=pixels", "the peg task has"),
         ("representation.model.image_size=128", "must match"),
         ("representation.seed=3", "set --config.seed instead"),
+        ("privileged_num_minibatches=-1", "must be >= 0"),
     ],
 )
 def test_bad_peg_configs_are_refused_before_anything_runs(override, message):
@@ -151,6 +152,24 @@ def test_the_cli_refuses_group_only_options_for_peg(capsys):
     assert "peg task has none" in capsys.readouterr().err
     assert train_cli.main(["--config.task=walk"]) == 2
     assert "task must be one of" in capsys.readouterr().err
+
+
+def test_only_the_privileged_policy_takes_privileged_num_minibatches():
+    cfg = pipeline.make_config("gpu", ["task=peg", "representations=full,no_vision"])
+    configs = {n: peg_pipeline.policy_ppo_config(cfg, n) for n in peg_pipeline.policy_names(cfg)}
+    assert {n: (c.observation, c.num_minibatches) for n, c in configs.items()} == {
+        "ppo-latent-full": ("latent", 8),
+        "ppo-latent-no_vision": ("latent", 8),
+        "ppo-privileged": ("privileged", 64),
+    }
+    unset = pipeline.make_config("quick", ["task=peg"])
+    assert peg_pipeline.policy_ppo_config(unset, "ppo-privileged").num_minibatches == 4
+    # Its batch must tile the envs too, checked before anything runs.
+    with pytest.raises(ValueError, match="ppo.batch_size \\* ppo.num_minibatches"):
+        pipeline.make_config(
+            "cpu-smoke", ["task=peg", "policies=latent,privileged", "ppo.num_envs=8",
+                          "privileged_num_minibatches=3"]
+        )  # fmt: skip
 
 
 def test_every_peg_preset_is_valid():
