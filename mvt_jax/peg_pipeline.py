@@ -119,9 +119,10 @@ class PegTrainConfig:
     policies: tuple[str, ...] = ("latent", "privileged")  # PEG_POLICIES; () skips PPO
     ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: peg_ppo_config())
     # The privileged policy's own ppo.num_minibatches (0: the same as ppo's): with one 10-step
-    # unroll of each of 2,048 envs per iteration it fell from 70 to ~5 eval reward and stayed
-    # low, where 8 unrolls per env per iteration (64 minibatches of 256) inserted every peg
-    # (RESULTS.md, session 44); the latent policy learned at the former (93.8%, session 43).
+    # unroll of each of 2,048 envs per iteration it fell from 70 to ~5 eval reward and was at 47
+    # after 2.4M steps (0 of 256 inserted), where 8 unrolls per env per iteration (64
+    # minibatches of 256) inserted every peg (RESULTS.md, session 44); the latent policy
+    # learned at the former (93.8%, session 43).
     privileged_num_minibatches: int = 0
     eval: PegEvalConfig = dataclasses.field(default_factory=PegEvalConfig)
 
