@@ -4,6 +4,8 @@
   python benchmarks/peg_privileged_ppo.py --timesteps 640 --envs 4 --evals 0 --worlds 2 --steps 5
   python benchmarks/peg_privileged_ppo.py --hole-error 4     # the hole known to ~4 mm, not exactly
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --no-normalize  # raw obs
+  python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --minibatches 64 \
+      --timesteps 2400000        # the peg gpu preset's privileged PPO: 256/256 in 207 s on an H200
 
 brax PPO (mvt_jax.policy.ppo, the pipeline's trainer, peg PPO defaults: 100-step episodes,
 discount 0.97) on `privileged_state` with images off, then the trained policy and the scripted

@@ -244,6 +244,9 @@ PRESETS = {
             num_evals=10,
             num_eval_envs=256,
         ),
+        # 8 unrolls of each env per iteration for the privileged policy, as in `gpu` (its 4
+        # would be untested; at this preset's scale neither has been run).
+        privileged_num_minibatches=32,
         eval=PegEvalConfig(episodes=256, steps=100),
     ),
     # The one-command GPU pipeline (>= 100k samples, a representation, PPO on its latent
