@@ -207,20 +207,25 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
         return None
     from mvt_jax.viz import plt, save_figure  # pyplot on the Agg backend
 
-    fig, axes = plt.subplots(
-        3,
-        len(sweeps),
-        figsize=(4.6 * len(sweeps), 9.0),
-        squeeze=False,
-        gridspec_kw={"height_ratios": [3, 2, 2]},
-    )
-    for col, result in enumerate(sweeps):
+    drawn = []
+    for result in sweeps:
         rows = [row for row in result["rows"] if "worlds" in row and not row.get("error")]
         keys = result.get("plot") or sorted(
             {k for row in rows for k in row if k.endswith("_per_s")}
         )
+        drawn.append((result, rows, _series(rows, keys)))
+    # The legend panel is as tall as the longest legend (one ~0.16 in line of 7 pt per curve).
+    legend_inches = 0.3 + 0.16 * max(len(series) for _, _, series in drawn)
+    fig, axes = plt.subplots(
+        3,
+        len(sweeps),
+        figsize=(4.6 * len(sweeps), 7.0 + legend_inches),
+        squeeze=False,
+        gridspec_kw={"height_ratios": [4.2, 2.8, legend_inches]},
+    )
+    for col, (result, rows, series) in enumerate(drawn):
         top, legend = axes[0][col], axes[2][col]
-        for label, pts, fixed in _series(rows, keys):
+        for label, pts, fixed in series:
             if fixed:
                 top.axhline(pts[0][1], ls="--", lw=1, color=f"C{len(top.lines) % 10}", label=label)
             else:
@@ -247,7 +252,7 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
         # The legend gets a panel of its own: over the curves it hid them (and the title).
         handles, labels = top.get_legend_handles_labels()
         legend.axis("off")
-        legend.legend(handles, labels, fontsize=6, loc="upper center", ncol=1, frameon=False)
+        legend.legend(handles, labels, fontsize=7, loc="upper center", ncol=1, frameon=False)
         axes[1][col].set_xlabel("worlds")
         top.set_ylabel("per second (dashed: a peer at its own batch)")
         axes[1][col].set_ylabel("peak accelerator memory (GiB)")
