@@ -161,7 +161,15 @@ class PegTrainConfig:
             f"{self.privileged_num_minibatches}",
         )
         for name in policy_names(self):
-            policy_ppo_config(self, name).validate()
+            try:
+                policy_ppo_config(self, name).validate()
+            except ValueError as error:
+                if name != "ppo-privileged" or not self.privileged_num_minibatches:
+                    raise
+                raise ValueError(
+                    f"{error} (the privileged policy's ppo.num_minibatches is "
+                    f"privileged_num_minibatches={self.privileged_num_minibatches})"
+                ) from None
         self.eval.validate()
 
 

@@ -165,7 +165,7 @@ def test_only_the_privileged_policy_takes_privileged_num_minibatches():
     unset = pipeline.make_config("quick", ["task=peg"])
     assert peg_pipeline.policy_ppo_config(unset, "ppo-privileged").num_minibatches == 4
     # Its batch must tile the envs too, checked before anything runs.
-    with pytest.raises(ValueError, match="ppo.batch_size \\* ppo.num_minibatches"):
+    with pytest.raises(ValueError, match="ppo.num_envs .* privileged_num_minibatches=3"):
         pipeline.make_config(
             "cpu-smoke", ["task=peg", "policies=latent,privileged", "ppo.num_envs=8",
                           "privileged_num_minibatches=3"]
