@@ -91,6 +91,18 @@ def trained(tmp_path_factory):
     return folder, policy_dir, records
 
 
+def test_brax_steps_is_what_brax_ran(trained):
+    folder, _, records = trained
+    # TINY: 2 epochs of ceil(40,000 / (2 x 640)) = 32 iterations of 640 steps.
+    assert ppo.brax_steps(TINY, TINY.num_timesteps) == 40_960
+    assert ppo.latest_checkpoint(folder)[1] == 40_960 == max(r["step"] for r in records)
+    exact = dataclasses.replace(TINY, num_timesteps=2 * 640 * 5)
+    assert ppo.brax_steps(exact, exact.num_timesteps) == exact.num_timesteps
+    gpu = dataclasses.replace(TINY, num_envs=2048, batch_size=256, num_minibatches=64,
+                              unroll_length=10, num_evals=10)  # fmt: skip
+    assert ppo.brax_steps(gpu, 2_400_000) == 9 * 2 * 163_840  # 2,949,120
+
+
 def test_importing_the_project_keeps_mjx_s_warp_notice_off_stdout():
     # mujoco-mjx prints "Failed to import warp: ..." when Warp is absent; a fresh process shows
     # whether importing mvt_jax / envs (which import mjx first) keeps it out of users' output.

@@ -168,6 +168,15 @@ def steps_per_iteration(cfg: PPOConfig) -> int:
     return cfg.batch_size * cfg.num_minibatches * cfg.unroll_length
 
 
+def brax_steps(cfg: PPOConfig, steps: int) -> int:
+    """Env steps one brax run asked for `steps` takes: brax 0.14.2 runs whole iterations in
+    each of its num_evals - 1 (at least 1) evaluation epochs, so it rounds up, by up to an epoch
+    of iterations (the peg gpu preset's privileged policy: 2.95M for 2.4M)."""
+    epochs = max(cfg.num_evals - 1, 1)
+    per_epoch = -(-steps // (epochs * steps_per_iteration(cfg)))
+    return epochs * per_epoch * steps_per_iteration(cfg)
+
+
 def policy_folder(run: Path) -> Path:
     """Where `train` saves the final policy of a PPO run folder."""
     return Path(run) / "policy"
@@ -306,6 +315,12 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
         target, learning_rate = phase(cfg, done_steps)
         if done_steps:
             print(f"[ppo] from step {done_steps} to {target} at learning rate {learning_rate:g}")
+        runs = brax_steps(cfg, target - done_steps)
+        if runs > target - done_steps:
+            print(
+                f"[ppo] brax takes {runs:,} steps for the {target - done_steps:,} asked (whole "
+                f"iterations of {steps_per_iteration(cfg):,} in each evaluation epoch)"
+            )
         params = _brax_train(
             env, cfg, folder, seed, done_steps, target, learning_rate, restore, progress
         )
