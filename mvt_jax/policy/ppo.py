@@ -321,6 +321,8 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
                 f"[ppo] brax takes {runs:,} steps for the {target - done_steps:,} asked (whole "
                 f"iterations of {steps_per_iteration(cfg):,} in each evaluation epoch)"
             )
+            bar.total = max(bar.total, done_steps + runs)  # so the bar ends at 100%, not past it
+            bar.refresh()
         params = _brax_train(
             env, cfg, folder, seed, done_steps, target, learning_rate, restore, progress
         )
