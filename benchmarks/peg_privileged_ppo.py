@@ -4,6 +4,7 @@
   python benchmarks/peg_privileged_ppo.py --timesteps 640 --envs 4 --evals 0 --worlds 2 --steps 5
   python benchmarks/peg_privileged_ppo.py --hole-error 4     # the hole known to ~4 mm, not exactly
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --no-normalize  # raw obs
+  python benchmarks/peg_privileged_ppo.py --envs 64 --batch-size 8 --unroll-length 80  # 1 long unroll
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --minibatches 64 \
       --timesteps 2400000        # the peg gpu preset's privileged PPO: 256/256 in 207 s on an H200
 
@@ -68,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--envs", type=int, default=64)
     parser.add_argument("--batch-size", type=int, default=None, help="default: --envs")
     parser.add_argument("--minibatches", type=int, default=8)
+    parser.add_argument(
+        "--unroll-length", type=int, default=None, help="steps per unroll; default: ppo's (10)"
+    )
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument(
         "--evals", type=int, default=6, help="brax evaluations; 0: none (none compiled)"
@@ -100,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         num_envs=args.envs,
         batch_size=args.batch_size or args.envs,
         num_minibatches=args.minibatches,
+        **({} if args.unroll_length is None else {"unroll_length": args.unroll_length}),
         learning_rate=args.learning_rate,
         num_evals=max(args.evals, 1),
         num_eval_envs=min(args.envs, 32),
