@@ -4,7 +4,7 @@
   python benchmarks/peg_privileged_ppo.py --timesteps 640 --envs 4 --evals 0 --worlds 2 --steps 5
   python benchmarks/peg_privileged_ppo.py --hole-error 4     # the hole known to ~4 mm, not exactly
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --no-normalize  # raw obs
-  python benchmarks/peg_privileged_ppo.py --envs 64 --batch-size 8 --unroll-length 80  # 1 long unroll
+  python benchmarks/peg_privileged_ppo.py --envs 64 --batch-size 8 --unroll-length 80  # 80-step
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --minibatches 64 \
       --timesteps 2400000        # the peg gpu preset's privileged PPO: 256/256 in 207 s on an H200
 
