@@ -69,9 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--envs", type=int, default=64)
     parser.add_argument("--batch-size", type=int, default=None, help="default: --envs")
     parser.add_argument("--minibatches", type=int, default=8)
-    parser.add_argument(
-        "--unroll-length", type=int, default=None, help="steps per unroll; default: ppo's (10)"
-    )
+    parser.add_argument("--unroll-length", type=int, default=ppo.PPOConfig.unroll_length)
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument(
         "--evals", type=int, default=6, help="brax evaluations; 0: none (none compiled)"
@@ -104,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         num_envs=args.envs,
         batch_size=args.batch_size or args.envs,
         num_minibatches=args.minibatches,
-        **({} if args.unroll_length is None else {"unroll_length": args.unroll_length}),
+        unroll_length=args.unroll_length,
         learning_rate=args.learning_rate,
         num_evals=max(args.evals, 1),
         num_eval_envs=min(args.envs, 32),
