@@ -15,6 +15,7 @@ then ignores it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -48,7 +49,7 @@ def measure(kind: str, args) -> dict:
         episode_length=args.episode_length,
     )
     per_iteration = ppo.steps_per_iteration(cfg)
-    cfg = ppo.dataclasses.replace(cfg, num_timesteps=2 * args.iterations * per_iteration)
+    cfg = dataclasses.replace(cfg, num_timesteps=2 * args.iterations * per_iteration)
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
         ppo.train(policy_env(kind, args.image_size), cfg, Path(folder), desc=f"ppo-{kind}")
