@@ -122,7 +122,9 @@ class PegTrainConfig:
     # unroll of each of 2,048 envs per iteration it fell from 70 to ~5 eval reward and was at 47
     # after 2.4M steps (0 of 256 inserted), where 8 unrolls per env per iteration (64
     # minibatches of 256) inserted every peg (RESULTS.md, session 44); the latent policy
-    # learned at the former (93.8%, session 43).
+    # learned at the former (93.8%, session 43). What matters is the steps each env runs per
+    # iteration, not the iteration's size: one 10-step unroll of 16,384 envs (the same 163,840
+    # steps and Adam steps) collapsed as well (session 46); 40-80 steps per env learned on CPU.
     privileged_num_minibatches: int = 0
     eval: PegEvalConfig = dataclasses.field(default_factory=PegEvalConfig)
 
