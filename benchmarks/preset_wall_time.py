@@ -11,7 +11,8 @@ compiled programs). A row per run: the process's wall time (imports included), e
 seconds from the run's `metrics.jsonl` timing record (compiles included), and the run's
 evaluation from `eval.json` (group: each policy's ratio to perfect; peg: each policy's share
 inserted at the end). `--extra` passes more train.py arguments (one string, e.g.
-"--config.ppo.num_timesteps=1000000"). A run that fails is a row with its exit status and the
+"--config.ppo.num_timesteps=1000000", or "--stop-after pretrain" to time the stages up to one:
+such a row has no scores). A run that fails is a row with its exit status and the
 tail of its output. `--workdir DIR` keeps the run folders (DIR/<task>-cold, -warm) and caches.
 """
 
@@ -36,7 +37,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def scores(run_dir: Path) -> dict[str, float]:
-    """{policy: ratio to perfect (group) or share inserted at the end (peg)} of a finished run."""
+    """{policy: ratio to perfect (group) or share inserted at the end (peg)} of a finished run;
+    {} for a run stopped before its evaluation (`--extra "--stop-after pretrain"`)."""
+    if not (run_dir / "eval.json").exists():
+        return {}
     rows = json.loads((run_dir / "eval.json").read_text())["rows"]
     key = "ratio_to_perfect" if "ratio_to_perfect" in rows[0] else "success_at_end"
     return {f"score/{r['policy']}": r[key] for r in rows}

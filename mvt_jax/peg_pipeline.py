@@ -676,18 +676,18 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
     summary = summarise_dataset(data, cfg)
     print(summary)
     if stop_after == "collect":
-        return folder
+        return clock.stopped(folder)
     with clock.stage("pretrain"):
         representations = stage_pretrain(folder, cfg, data)
     del data  # the PPO and evaluation stages do not read the dataset
     rep_rows = representation_rows(representations)
     if stop_after == "pretrain":
         print(representation_table(rep_rows))  # what a pretraining-only run is for
-        return folder
+        return clock.stopped(folder)
     with clock.stage("ppo"):
         policies = stage_ppo(folder, cfg, representations)
     if stop_after == "ppo":
-        return folder
+        return clock.stopped(folder)
     with clock.stage("evaluate"):
         rows = stage_evaluate(folder, cfg, policies)
     tables = markdown_tables(rep_rows, rows, cfg.eval)

@@ -459,18 +459,18 @@ def train(
     if not figure.exists():  # once per run, not per resuming or parallel process
         viz.dataset_figure(arrays, meta["data"]["heading_reset_probs"], folder / "figures")
     if stop_after == "collect":
-        return folder
+        return clock.stopped(folder)
     with clock.stage("pretrain"):
         checkpoints = stage_pretrain(folder, cfg, arrays, only=models)
     missing = [m for m in cfg.study.models if m not in checkpoints]
     if stop_after == "pretrain" or missing:
         if missing and stop_after != "pretrain":
             print(f"[eval] waiting for {missing}: run again without --models to evaluate")
-        return folder
+        return clock.stopped(folder)
     with clock.stage("ppo"):
         policies = stage_ppo(folder, cfg, checkpoints)
     if stop_after == "ppo":
-        return folder
+        return clock.stopped(folder)
     with clock.stage("evaluate"):
         rows = stage_evaluate(folder, cfg, checkpoints, policies)
     table = evaluate.format_table(rows, cfg.eval.steps)

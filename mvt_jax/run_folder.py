@@ -185,6 +185,13 @@ class StageClock:
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
 
+    def stopped(self, folder: Path) -> Path:
+        """finish() for a call that ends before its report (`--stop-after`, or waiting for
+        another process's models): its timing record is logged and printed all the same, so
+        the stages it ran are timed too; returns the folder."""
+        print(self.finish(folder))
+        return folder
+
     def finish(self, folder: Path) -> str:
         """Logs one metrics record {stage: timing, seconds/<stage>, seconds/total} and returns
         the same numbers as a markdown table for report.md."""

@@ -40,6 +40,65 @@ def test_render_throughput_runs(tmp_path):
     assert result["visible_geoms"] == 16
 
 
+def test_render_stages_times_every_stage_of_the_renderer(tmp_path):
+    result = _run(
+        "render_stages.py",
+        *("--worlds", "2", "--size", "16", "--frames", "1", "--reps", "1"),
+        tmp_path=tmp_path,
+    )
+    stages = [row["stage"] for row in result["rows"]]
+    assert stages == [
+        "depth",
+        "cast",
+        "cast+normals",
+        "cast+normals-carried",
+        "render",
+        "render-carried",
+        "render+flow",
+    ]
+    for row in result["rows"]:
+        assert row["compile_s"] > 0 and row["images_per_s"] > 0, row["stage"]
+
+
+def test_vae_step_times_both_upsamplings_as_gradient_scan_loop_and_slices(tmp_path):
+    result = _run(
+        "vae_step.py",
+        *("--sizes", "32", "--batch", "4", "--reps", "2", "--slices", "2", "--quick-vae"),
+        tmp_path=tmp_path,
+    )
+    assert result["quick_vae"] and result["batch"] == 4
+    rows = result["rows"]
+    assert [(r["size"], r["upsampling"]) for r in rows] == [(32, "transpose"), (32, "subpixel")]
+    for row in rows:
+        for key in ("compile_s", "gradient_ms", "scan_step_ms", "loop_step_ms", "slices_2_step_ms"):
+            assert np.isfinite(row[key]) and row[key] > 0, (row["upsampling"], key)
+
+
+def test_preset_wall_time_times_a_cold_and_a_warm_run_of_the_stages_asked_for(tmp_path):
+    """The script's own runs (train.py as a process, each cache state), stopped after collect
+    to stay CPU-sized: the timing record is logged for a call that stops early too."""
+    result = _run(
+        "preset_wall_time.py",
+        *("--tasks", "group", "--preset", "cpu-smoke", "--extra", "--stop-after collect"),
+        tmp_path=tmp_path,
+    )
+    rows = result["rows"]
+    assert [(r["task"], r["cache"]) for r in rows] == [("group", "cold"), ("group", "warm")]
+    for row in rows:
+        assert row["error"] is None and row["wall_s"] > row["seconds/collect"] > 0, row
+        assert "seconds/pretrain" not in row and not any(k.startswith("score/") for k in row)
+
+
+def test_preset_wall_time_reports_a_failed_run_as_its_row(tmp_path):
+    sys.path.insert(0, str(BENCHMARKS))
+    import preset_wall_time
+
+    argv = ["--tasks", "group", "--preset", "cpu-smoke", "--no-warm", "--json", str(tmp_path / "r")]
+    assert preset_wall_time.main([*argv, "--extra=--config.no_such_field=1"]) == 1
+    (row,) = json.loads((tmp_path / "r").read_text())["rows"]
+    assert row["error"].startswith("exit ") and "no_such_field" in row["error"], row
+
+
 def test_group_env_throughput_runs_physics_env_and_encoder(tmp_path):
     result = _run(
         "group_env_throughput.py",
