@@ -5,6 +5,7 @@
   python benchmarks/peg_privileged_ppo.py --hole-error 4     # the hole known to ~4 mm, not exactly
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --no-normalize  # raw obs
   python benchmarks/peg_privileged_ppo.py --envs 64 --batch-size 8 --unroll-length 80  # 80-step
+  python benchmarks/peg_privileged_ppo.py --envs 64 --minibatches 1 --entropy-cost 1e-2
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --minibatches 64 \
       --timesteps 2400000        # the peg gpu preset's privileged PPO: 256/256 in 207 s on an H200
 
@@ -71,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--minibatches", type=int, default=8)
     parser.add_argument("--unroll-length", type=int, default=ppo.PPOConfig.unroll_length)
     parser.add_argument("--learning-rate", type=float, default=1e-3)
+    parser.add_argument("--entropy-cost", type=float, default=ppo.PPOConfig.entropy_cost)
     parser.add_argument(
         "--evals", type=int, default=6, help="brax evaluations; 0: none (none compiled)"
     )
@@ -104,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         num_minibatches=args.minibatches,
         unroll_length=args.unroll_length,
         learning_rate=args.learning_rate,
+        entropy_cost=args.entropy_cost,
         num_evals=max(args.evals, 1),
         num_eval_envs=min(args.envs, 32),
         run_evals=args.evals > 0,
