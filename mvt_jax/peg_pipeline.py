@@ -670,36 +670,35 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
     cfg.validate()
     require(stop_after in STAGES, f"stop_after must be one of {STAGES}, got {stop_after!r}")
     print(f"run folder: {folder}")
-    clock = StageClock()
-    with clock.stage("collect"):
-        data = stage_collect(folder, cfg)
-    summary = summarise_dataset(data, cfg)
-    print(summary)
-    if stop_after == "collect":
-        return clock.stopped(folder)
-    with clock.stage("pretrain"):
-        representations = stage_pretrain(folder, cfg, data)
-    del data  # the PPO and evaluation stages do not read the dataset
-    rep_rows = representation_rows(representations)
-    if stop_after == "pretrain":
-        print(representation_table(rep_rows))  # what a pretraining-only run is for
-        return clock.stopped(folder)
-    with clock.stage("ppo"):
-        policies = stage_ppo(folder, cfg, representations)
-    if stop_after == "ppo":
-        return clock.stopped(folder)
-    with clock.stage("evaluate"):
-        rows = stage_evaluate(folder, cfg, policies)
-    tables = markdown_tables(rep_rows, rows, cfg.eval)
-    print(tables)
-    timing = clock.finish(folder)
-    print(timing)
-    write_report(
-        folder,
-        f"peg task, preset `{cfg.preset}`, seed {cfg.seed}, {cfg.env.peg_shape} peg",
-        summary,
-        tables + "\n" + viz.figure_link(folder, INSERTION_FIGURE, "insertion"),
-        (INSERTION_FIGURE,),
-        timing,
-    )
-    return folder
+    with StageClock(folder) as clock:
+        with clock.stage("collect"):
+            data = stage_collect(folder, cfg)
+        summary = summarise_dataset(data, cfg)
+        print(summary)
+        if stop_after == "collect":
+            return folder
+        with clock.stage("pretrain"):
+            representations = stage_pretrain(folder, cfg, data)
+        del data  # the PPO and evaluation stages do not read the dataset
+        rep_rows = representation_rows(representations)
+        if stop_after == "pretrain":
+            print(representation_table(rep_rows))  # what a pretraining-only run is for
+            return folder
+        with clock.stage("ppo"):
+            policies = stage_ppo(folder, cfg, representations)
+        if stop_after == "ppo":
+            return folder
+        with clock.stage("evaluate"):
+            rows = stage_evaluate(folder, cfg, policies)
+        tables = markdown_tables(rep_rows, rows, cfg.eval)
+        print(tables)
+        timing = clock.table()
+        write_report(
+            folder,
+            f"peg task, preset `{cfg.preset}`, seed {cfg.seed}, {cfg.env.peg_shape} peg",
+            summary,
+            tables + "\n" + viz.figure_link(folder, INSERTION_FIGURE, "insertion"),
+            (INSERTION_FIGURE,),
+            timing,
+        )
+        return folder

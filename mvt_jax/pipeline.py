@@ -450,43 +450,42 @@ def train(
     check_models(cfg, models)
     folder = folder or open_run(cfg)
     print(f"run folder: {folder}")
-    clock = StageClock()
-    with clock.stage("collect"):
-        arrays, meta = stage_collect(folder, cfg)
-    summary = summarise_dataset(arrays, meta)
-    print(summary)
-    figure = folder / "figures" / "dataset.png"
-    if not figure.exists():  # once per run, not per resuming or parallel process
-        viz.dataset_figure(arrays, meta["data"]["heading_reset_probs"], folder / "figures")
-    if stop_after == "collect":
-        return clock.stopped(folder)
-    with clock.stage("pretrain"):
-        checkpoints = stage_pretrain(folder, cfg, arrays, only=models)
-    missing = [m for m in cfg.study.models if m not in checkpoints]
-    if stop_after == "pretrain" or missing:
-        if missing and stop_after != "pretrain":
-            print(f"[eval] waiting for {missing}: run again without --models to evaluate")
-        return clock.stopped(folder)
-    with clock.stage("ppo"):
-        policies = stage_ppo(folder, cfg, checkpoints)
-    if stop_after == "ppo":
-        return clock.stopped(folder)
-    with clock.stage("evaluate"):
-        rows = stage_evaluate(folder, cfg, checkpoints, policies)
-    table = evaluate.format_table(rows, cfg.eval.steps)
-    print(table)
-    timing = clock.finish(folder)
-    print(timing)
-    write_report(
-        folder,
-        f"preset `{cfg.preset}`, seed {cfg.seed}",
-        summary,
-        f"![dataset]({figure.relative_to(folder)})\n\n"
-        + f"## Closed-loop scores ({cfg.eval.runs} runs x {cfg.eval.steps} steps)\n\n"
-        + evaluate.markdown_table(rows)
-        + "\n\n"
-        + viz.figure_link(folder, REWARD_FIGURE, "cumulative reward"),
-        (figure.name, REWARD_FIGURE),
-        timing,
-    )
-    return folder
+    with StageClock(folder) as clock:
+        with clock.stage("collect"):
+            arrays, meta = stage_collect(folder, cfg)
+        summary = summarise_dataset(arrays, meta)
+        print(summary)
+        figure = folder / "figures" / "dataset.png"
+        if not figure.exists():  # once per run, not per resuming or parallel process
+            viz.dataset_figure(arrays, meta["data"]["heading_reset_probs"], folder / "figures")
+        if stop_after == "collect":
+            return folder
+        with clock.stage("pretrain"):
+            checkpoints = stage_pretrain(folder, cfg, arrays, only=models)
+        missing = [m for m in cfg.study.models if m not in checkpoints]
+        if stop_after == "pretrain" or missing:
+            if missing and stop_after != "pretrain":
+                print(f"[eval] waiting for {missing}: run again without --models to evaluate")
+            return folder
+        with clock.stage("ppo"):
+            policies = stage_ppo(folder, cfg, checkpoints)
+        if stop_after == "ppo":
+            return folder
+        with clock.stage("evaluate"):
+            rows = stage_evaluate(folder, cfg, checkpoints, policies)
+        table = evaluate.format_table(rows, cfg.eval.steps)
+        print(table)
+        timing = clock.table()
+        write_report(
+            folder,
+            f"preset `{cfg.preset}`, seed {cfg.seed}",
+            summary,
+            f"![dataset]({figure.relative_to(folder)})\n\n"
+            + f"## Closed-loop scores ({cfg.eval.runs} runs x {cfg.eval.steps} steps)\n\n"
+            + evaluate.markdown_table(rows)
+            + "\n\n"
+            + viz.figure_link(folder, REWARD_FIGURE, "cumulative reward"),
+            (figure.name, REWARD_FIGURE),
+            timing,
+        )
+        return folder

@@ -171,11 +171,27 @@ def show_rollouts_in_report(folder: Path) -> Path | None:
 
 class StageClock:
     """Wall seconds of each stage in this call (compiles included), for report.md: where a
-    run's time goes is the first thing to know when making it faster."""
+    run's time goes is the first thing to know when making it faster.
 
-    def __init__(self) -> None:
+    `with StageClock(folder) as clock:` around a call's stages: when the call ends without an
+    error, whichever stage it stops after (`--stop-after`, or waiting for another process's
+    models), one metrics record {stage: timing, seconds/<stage>, seconds/total} is logged and
+    the table printed."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
         self.start = time.perf_counter()
         self.seconds: dict[str, float] = {}
+
+    def __enter__(self) -> StageClock:
+        return self
+
+    def __exit__(self, error_type, *_) -> None:
+        if error_type is None:
+            total = time.perf_counter() - self.start
+            record = {f"seconds/{k}": v for k, v in self.seconds.items()}
+            log_metrics(self.folder, {"stage": "timing", **record, "seconds/total": total})
+            print(self.table())
 
     @contextlib.contextmanager
     def stage(self, name: str):
@@ -185,19 +201,9 @@ class StageClock:
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
 
-    def stopped(self, folder: Path) -> Path:
-        """finish() for a call that ends before its report (`--stop-after`, or waiting for
-        another process's models): its timing record is logged and printed all the same, so
-        the stages it ran are timed too; returns the folder."""
-        print(self.finish(folder))
-        return folder
-
-    def finish(self, folder: Path) -> str:
-        """Logs one metrics record {stage: timing, seconds/<stage>, seconds/total} and returns
-        the same numbers as a markdown table for report.md."""
+    def table(self) -> str:
+        """The stages' seconds so far as a markdown table, for report.md."""
         total = time.perf_counter() - self.start
-        record = {f"seconds/{k}": v for k, v in self.seconds.items()}
-        log_metrics(folder, {"stage": "timing", **record, "seconds/total": total})
         lines = [
             "## Wall time of this call (a stage reused from an earlier call shows only its reload)",
             "",

@@ -89,8 +89,8 @@ def test_preset_wall_time_times_a_cold_and_a_warm_run_of_the_stages_asked_for(tm
         assert "seconds/pretrain" not in row and not any(k.startswith("score/") for k in row)
 
 
-def test_preset_wall_time_reports_a_failed_run_as_its_row(tmp_path):
-    sys.path.insert(0, str(BENCHMARKS))
+def test_preset_wall_time_reports_a_failed_run_as_its_row(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
     import preset_wall_time
 
     argv = ["--tasks", "group", "--preset", "cpu-smoke", "--no-warm", "--json", str(tmp_path / "r")]
