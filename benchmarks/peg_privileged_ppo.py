@@ -6,6 +6,7 @@
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --no-normalize  # raw obs
   python benchmarks/peg_privileged_ppo.py --envs 64 --batch-size 8 --unroll-length 80  # 80-step
   python benchmarks/peg_privileged_ppo.py --envs 64 --minibatches 1 --entropy-cost 1e-2
+  python benchmarks/peg_privileged_ppo.py --envs 64 --minibatches 1 --stagger  # envs out of phase
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --minibatches 64 \
       --timesteps 2400000        # the peg gpu preset's privileged PPO: 256/256 in 207 s on an H200
 
@@ -83,6 +84,11 @@ def main(argv: list[str] | None = None) -> int:
         "--hole-error", type=float, default=0.0, help="mm, std of each world's hole belief error"
     )
     parser.add_argument(
+        "--stagger",
+        action="store_true",
+        help="ppo.stagger_episodes=True (each training env starts at a random step of its episode)",
+    )
+    parser.add_argument(
         "--no-normalize",
         action="store_true",
         help="ppo.normalize_observations=False (brax's running normaliser off)",
@@ -111,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         num_eval_envs=min(args.envs, 32),
         run_evals=args.evals > 0,
         normalize_observations=not args.no_normalize,
+        stagger_episodes=args.stagger,
     )
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()

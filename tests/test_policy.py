@@ -184,6 +184,50 @@ def test_with_run_evals_off_the_env_is_reset_for_training_only_and_trains_the_sa
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_staggered_episodes_start_out_of_phase_and_stay_so_the_eval_env_is_not_staggered():
+    env = TargetEnv()
+    wrap = ppo.training_wrapper(env)
+    train_env = wrap(env, episode_length=20, action_repeat=1)
+    eval_env = wrap(TargetEnv(), episode_length=20, action_repeat=1)
+    keys = jax.random.split(jax.random.PRNGKey(0), 256)
+    state = jax.jit(train_env.reset)(keys)
+    start = np.asarray(state.info["steps"]).astype(int)
+    assert start.min() >= 0 and start.max() <= 19 and len(np.unique(start)) >= 15
+    np.testing.assert_array_equal(np.asarray(jax.jit(eval_env.reset)(keys).info["steps"]), 0)
+    step = jax.jit(train_env.step)
+    action = jnp.zeros((256, 1))
+    cut_at = np.full(256, -1)
+    for t in range(1, 26):
+        state = step(state, action)
+        done = np.asarray(state.done) > 0
+        cut_at[done & (cut_at < 0)] = t
+    np.testing.assert_array_equal(cut_at, 20 - start)  # the first episode is cut early
+    # then whole episodes, the phase kept (the count reads 20 on the step that cuts, 1 after)
+    after = np.asarray(state.info["steps"]).astype(int)
+    np.testing.assert_array_equal(after, (25 - cut_at - 1) % 20 + 1)
+
+
+def test_in_a_staggered_run_training_episodes_start_cut_and_brax_s_evaluations_stay_whole(
+    tmp_path,
+):
+    """A reward of 1 per step: an episode's reward is its length. brax's first training
+    episodes end early (their mean length < 20), its evaluation episodes run all 20 steps."""
+
+    class OnePerStep(TargetEnv):
+        def step(self, state, action):
+            return super().step(state, action).replace(reward=jnp.ones(()))
+
+    records = []
+    cfg = dataclasses.replace(
+        TINY, stagger_episodes=True, num_timesteps=2560, num_evals=2, training_curve_points=4
+    )
+    policy_dir = ppo.train(OnePerStep(), cfg, tmp_path, seed=0, log=records.append)
+    assert [r["eval/episode_reward"] for r in evaluations(records)] == [20.0, 20.0]
+    training = [r["episode/sum_reward"] for r in records if "episode/sum_reward" in r]
+    assert training[0] < 19.0 and training[-1] == 20.0, training
+    assert json.loads((policy_dir / "policy.json").read_text())["ppo"]["stagger_episodes"]
+
+
 def test_an_interrupted_run_resumes_from_its_last_checkpoint(trained, tmp_path):
     folder, _, _ = trained
     path, step = ppo.latest_checkpoint(folder)

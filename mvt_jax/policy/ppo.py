@@ -12,6 +12,7 @@ moments start again; brax does not save them).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import json
@@ -23,7 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
-from brax.envs.base import Env, State
+from brax.envs.base import Env, State, Wrapper
+from brax.envs.wrappers import training as brax_training
 from brax.training.acme import running_statistics
 from brax.training.agents.ppo import checkpoint as ppo_checkpoint
 from brax.training.agents.ppo import networks as ppo_networks
@@ -97,6 +99,13 @@ class PPOConfig:
     # checkpoint brax's evaluation scored highest: early stopping on brax's eval episodes,
     # which are not the evaluate stage's; needs run_evals). PPO here can peak, then fall.
     select: str = "last"
+    # brax starts every training env at step 0 and cuts every episode at the same step, so all
+    # envs stay in phase: with one unroll per iteration (batch_size * num_minibatches ==
+    # num_envs) each update sees one stretch of the episode only (steps 0-9, then 10-19, ...).
+    # True starts each training env's first episode at a random step of it (that episode is
+    # cut sooner, and bootstrapped as brax does any cut), so every unroll mixes all stretches.
+    # brax's evaluation episodes are not staggered.
+    stagger_episodes: bool = False
 
     def validate(self) -> None:
         require(
@@ -373,6 +382,43 @@ class NothingToEvaluate(Env):
         return "none"  # no physics behind it
 
 
+class StaggeredEpisodes(Wrapper):
+    """Starts each env's first episode at a random step in [0, episode_length): wraps brax's
+    training wrappers (its EpisodeWrapper counts info['steps'] and cuts the episode at
+    episode_length; after a cut the count restarts at 0, so the envs stay out of phase)."""
+
+    def __init__(self, env: Env, episode_length: int):
+        super().__init__(env)
+        self.episode_length = episode_length
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        draw = lambda k: jax.random.randint(jax.random.fold_in(k, 1), (), 0, self.episode_length)
+        start = jax.vmap(draw)(rng)  # rng: one key per env, as brax's VmapWrapper takes them
+        state.info["steps"] = start.astype(state.info["steps"].dtype)
+        return state
+
+
+def _eval_env(env: Env, cfg: PPOConfig) -> Env | None:
+    """What brax evaluates on: None (brax: the training env itself), NothingToEvaluate without
+    evaluations, or a shallow copy of the env when the training env's episodes are staggered,
+    so that training_wrapper can tell the two apart."""
+    if not cfg.run_evals:
+        return NothingToEvaluate(env.action_size)
+    return copy.copy(env) if cfg.stagger_episodes else None
+
+
+def training_wrapper(train_env: Env):
+    """brax's wrap_env_fn: brax's own training wrappers, with StaggeredEpisodes around them for
+    `train_env` only (brax wraps its eval env with the same function)."""
+
+    def wrap(env, episode_length, action_repeat, randomization_fn=None):
+        wrapped = brax_training.wrap(env, episode_length, action_repeat, randomization_fn)
+        return StaggeredEpisodes(wrapped, episode_length) if env is train_env else wrapped
+
+    return wrap
+
+
 def _brax_train(env, cfg, folder, seed, done_steps, target, learning_rate, restore, progress):
     """One brax PPO run from done_steps (restoring `restore`) to at least `target` steps; its
     checkpoints go to checkpoint_folder(folder, done_steps). Returns the final params."""
@@ -397,11 +443,12 @@ def _brax_train(env, cfg, folder, seed, done_steps, target, learning_rate, resto
         num_evals=cfg.num_evals,
         num_eval_envs=cfg.num_eval_envs,
         run_evals=cfg.run_evals,
-        eval_env=None if cfg.run_evals else NothingToEvaluate(env.action_size),
         log_training_metrics=cfg.training_curve_points > 0,
         # brax logs every training step when this is 0 or None
         training_metrics_steps=(target - done_steps) // max(cfg.training_curve_points, 1),
         deterministic_eval=True,
+        eval_env=_eval_env(env, cfg),
+        wrap_env_fn=training_wrapper(env) if cfg.stagger_episodes else None,
         progress_fn=progress,
         save_checkpoint_path=str(checkpoint_folder(folder, done_steps)),
         restore_checkpoint_path=str(restore) if restore else None,
