@@ -104,7 +104,8 @@ class PPOConfig:
     # num_envs) each update sees one stretch of the episode only (steps 0-9, then 10-19, ...).
     # True starts each training env's first episode at a random step of it (that episode is
     # cut sooner, and bootstrapped as brax does any cut), so every unroll mixes all stretches.
-    # brax's evaluation episodes are not staggered.
+    # brax's evaluation episodes are not staggered. It did not stop the peg privileged policy's
+    # collapse at one unroll per iteration (RESULTS.md, session 47).
     stagger_episodes: bool = False
 
     def validate(self) -> None:
