@@ -124,6 +124,9 @@ def log_metrics(folder: Path, record: dict) -> None:
             writer.add_scalar(f"{prefix}/{key}", value, step)
 
 
+POLICIES_FIGURE = "ppo-policies.png"
+
+
 def train_ppo(folder: Path, name: str, env, cfg, out: Path, seed: int) -> Path:
     """mvt_jax.policy.ppo.train of one policy of a run into `out`, its records logged to the run
     as policy `name`, its reward curve drawn into figures/; returns the policy folder."""
@@ -138,6 +141,9 @@ def train_ppo(folder: Path, name: str, env, cfg, out: Path, seed: int) -> Path:
         desc=name,
     )
     viz.ppo_curve(out / "progress.jsonl", folder / "figures" / f"{name}.png", ppo.REWARD_CURVES)
+    # Redrawn after each policy from every policy's progress so far, so a cut run has it too.
+    runs = {p.parent.name: p for p in sorted(out.parent.glob("*/progress.jsonl"))}
+    viz.policy_curves(runs, folder / "figures" / POLICIES_FIGURE, ppo.REWARD_CURVES)
     return policy
 
 

@@ -162,6 +162,11 @@ def save_gif(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 4) -> P
     return path
 
 
+def _points(records: list[dict], key: str) -> list[tuple[int, float]]:
+    """(step, record[key]) of the progress records holding `key`, in step order."""
+    return sorted((r["step"], r[key]) for r in records if key in r)
+
+
 def ppo_curve(progress: Path, path: Path, series: dict[str, str]) -> Path | None:
     """PPO's reward against env steps, one line per {label: progress.jsonl key} of `series`
     (mvt_jax.policy.ppo.REWARD_CURVES) that the run recorded."""
@@ -170,7 +175,7 @@ def ppo_curve(progress: Path, path: Path, series: dict[str, str]) -> Path | None
     records = files.read_jsonl(progress)
     curves = {}
     for label, key in series.items():
-        points = sorted((r["step"], r[key]) for r in records if key in r)
+        points = _points(records, key)
         if points:
             curves[label] = points
     if not curves:
@@ -182,6 +187,39 @@ def ppo_curve(progress: Path, path: Path, series: dict[str, str]) -> Path | None
     ax.set_ylabel("episode reward")
     ax.legend(fontsize=7)
     ax.set_title(path.stem, fontsize=9)
+    save_figure(fig, path)
+    return path
+
+
+def policy_curve_points(
+    progress: dict[str, Path], series: dict[str, str]
+) -> tuple[str, dict[str, list[tuple[int, float]]]]:
+    """(label, {policy: [(step, value), ...]}) for the first {label: progress.jsonl key} of
+    `series` that at least two of the policies' progress files recorded (brax's evaluations
+    before its training episodes, as ppo.REWARD_CURVES orders them); ("", {}) when none did."""
+    records = {name: files.read_jsonl(path) for name, path in progress.items() if path.exists()}
+    for label, key in series.items():
+        curves = {name: _points(rows, key) for name, rows in records.items()}
+        curves = {name: points for name, points in curves.items() if points}
+        if len(curves) >= 2:
+            return label, curves
+    return "", {}
+
+
+def policy_curves(progress: dict[str, Path], path: Path, series: dict[str, str]) -> Path | None:
+    """Every policy's PPO reward against env steps in one plot (a run's policies side by side,
+    the peg ablations' above all), from their progress.jsonl files, finished or not; None when
+    fewer than two policies recorded a curve (their own figures say it all)."""
+    label, curves = policy_curve_points(progress, series)
+    if not curves:
+        return None
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for name, points in curves.items():
+        ax.plot(*zip(*points, strict=True), "o-", label=name, markersize=2)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(f"episode reward ({label})")
+    ax.legend(fontsize=7)
+    ax.set_title("PPO policies", fontsize=9)
     save_figure(fig, path)
     return path
 

@@ -1,5 +1,5 @@
-"""Run folders: reopening (the same config resumes, a different one is refused) and the metrics
-log (metrics.jsonl and TensorBoard)."""
+"""Run folders: reopening (the same config resumes, a different one is refused), the metrics
+log (metrics.jsonl and TensorBoard), the report and the PPO policies' figure."""
 
 from __future__ import annotations
 
@@ -9,9 +9,17 @@ import math
 import struct
 
 import pytest
+from target_env import TINY, TargetEnv
 
-from mvt_jax import pipeline
-from mvt_jax.run_folder import close_tensorboard, log_metrics, open_run, show_rollouts_in_report
+from mvt_jax import files, pipeline, viz
+from mvt_jax.run_folder import (
+    POLICIES_FIGURE,
+    close_tensorboard,
+    log_metrics,
+    open_run,
+    show_rollouts_in_report,
+    train_ppo,
+)
 
 
 def test_a_folder_from_before_a_new_config_field_reopens_but_other_settings_do_not(tmp_path):
@@ -109,3 +117,41 @@ def test_the_report_shows_each_rollout_gif_once_however_often_eval_draws_one(tmp
         report.count("(figures/rollout-vae1.gif)") == report.count("(figures/rollout-cnn.gif)") == 1
     )
     assert "vae1_losses" not in report  # the training curves are train.py's to show
+
+
+def test_the_policies_figure_puts_every_policy_s_curve_side_by_side(tmp_path):
+    """brax's evaluations when two or more policies have them, else their training episodes;
+    nothing for a single policy (its own figure shows it)."""
+    series = {"eval episodes": "eval/episode_reward", "training episodes": "episode/sum_reward"}
+    logs = {
+        "a": [{"step": 20, "eval/episode_reward": 2.0}, {"step": 0, "eval/episode_reward": 1.0}],
+        "b": [{"step": 0, "eval/episode_reward": 5.0}, {"step": 10, "episode/sum_reward": 3.0}],
+        "c": [{"step": 10, "episode/sum_reward": 4.0}],
+    }
+    progress = {}
+    for name, records in logs.items():
+        progress[name] = tmp_path / name / "progress.jsonl"
+        progress[name].parent.mkdir()
+        for record in records:
+            files.append_jsonl(progress[name], record)
+    assert viz.policy_curve_points(progress, series) == (
+        "eval episodes",
+        {"a": [(0, 1.0), (20, 2.0)], "b": [(0, 5.0)]},
+    )
+    assert viz.policy_curve_points({k: progress[k] for k in "bc"}, series) == (
+        "training episodes",
+        {"b": [(10, 3.0)], "c": [(10, 4.0)]},
+    )
+    assert viz.policy_curve_points({"a": progress["a"]}, series) == ("", {})
+    figure = tmp_path / "figures" / "ppo-policies.png"
+    assert viz.policy_curves({"a": progress["a"]}, figure, series) is None and not figure.exists()
+    assert viz.policy_curves(progress, figure, series) == figure and figure.stat().st_size > 0
+
+
+def test_train_ppo_redraws_the_policies_figure_after_each_policy(tmp_path):
+    cfg = dataclasses.replace(TINY, num_timesteps=1280, num_evals=2)
+    figure = tmp_path / "figures" / POLICIES_FIGURE
+    train_ppo(tmp_path, "first", TargetEnv(), cfg, tmp_path / "ppo" / "first", seed=0)
+    assert (tmp_path / "figures" / "first.png").exists() and not figure.exists()
+    train_ppo(tmp_path, "second", TargetEnv(), cfg, tmp_path / "ppo" / "second", seed=1)
+    assert figure.exists()
