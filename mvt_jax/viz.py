@@ -180,13 +180,18 @@ def ppo_curve(progress: Path, path: Path, series: dict[str, str]) -> Path | None
             curves[label] = points
     if not curves:
         return None
-    fig, ax = plt.subplots(figsize=(4.5, 3))
+    return _reward_figure(curves, path, "episode reward", path.stem, (4.5, 3))
+
+
+def _reward_figure(curves: dict, path: Path, ylabel: str, title: str, size) -> Path:
+    """{label: [(env step, reward), ...]} as one line each."""
+    fig, ax = plt.subplots(figsize=size)
     for label, points in curves.items():
         ax.plot(*zip(*points, strict=True), "o-", label=label, markersize=3)
     ax.set_xlabel("env steps")
-    ax.set_ylabel("episode reward")
+    ax.set_ylabel(ylabel)
     ax.legend(fontsize=7)
-    ax.set_title(path.stem, fontsize=9)
+    ax.set_title(title, fontsize=9)
     save_figure(fig, path)
     return path
 
@@ -213,15 +218,7 @@ def policy_curves(progress: dict[str, Path], path: Path, series: dict[str, str])
     label, curves = policy_curve_points(progress, series)
     if not curves:
         return None
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    for name, points in curves.items():
-        ax.plot(*zip(*points, strict=True), "o-", label=name, markersize=2)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel(f"episode reward ({label})")
-    ax.legend(fontsize=7)
-    ax.set_title("PPO policies", fontsize=9)
-    save_figure(fig, path)
-    return path
+    return _reward_figure(curves, path, f"episode reward ({label})", "PPO policies", (5, 3.2))
 
 
 def traversal_grid(
