@@ -7,6 +7,7 @@
   python benchmarks/peg_privileged_ppo.py --envs 64 --batch-size 8 --unroll-length 80  # 80-step
   python benchmarks/peg_privileged_ppo.py --envs 64 --minibatches 1 --entropy-cost 1e-2
   python benchmarks/peg_privileged_ppo.py --envs 64 --minibatches 1 --stagger  # envs out of phase
+  python benchmarks/peg_privileged_ppo.py --envs 64 --minibatches 1 --discounting 0.9
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --minibatches 64 \
       --timesteps 2400000        # the peg gpu preset's privileged PPO: 256/256 in 207 s on an H200
 
@@ -75,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument("--entropy-cost", type=float, default=ppo.PPOConfig.entropy_cost)
     parser.add_argument(
+        "--discounting", type=float, default=None, help="default: the peg PPO config's"
+    )
+    parser.add_argument(
         "--evals", type=int, default=6, help="brax evaluations; 0: none (none compiled)"
     )
     parser.add_argument("--worlds", type=int, default=64, help="evaluation episodes")
@@ -118,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         run_evals=args.evals > 0,
         normalize_observations=not args.no_normalize,
         stagger_episodes=args.stagger,
+        **({} if args.discounting is None else {"discounting": args.discounting}),
     )
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
