@@ -8,6 +8,7 @@
   python benchmarks/peg_privileged_ppo.py --envs 64 --minibatches 1 --entropy-cost 1e-2
   python benchmarks/peg_privileged_ppo.py --envs 64 --minibatches 1 --stagger  # envs out of phase
   python benchmarks/peg_privileged_ppo.py --envs 64 --minibatches 1 --discounting 0.9
+  python benchmarks/peg_privileged_ppo.py --envs 64 --minibatches 1 --gae-lambda 0.5
   python benchmarks/peg_privileged_ppo.py --envs 2048 --batch-size 256 --minibatches 64 \
       --timesteps 2400000        # the peg gpu preset's privileged PPO: 256/256 in 207 s on an H200
 
@@ -78,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--discounting", type=float, default=None, help="default: the peg PPO config's"
     )
+    parser.add_argument("--gae-lambda", type=float, default=ppo.PPOConfig.gae_lambda)
     parser.add_argument(
         "--evals", type=int, default=6, help="brax evaluations; 0: none (none compiled)"
     )
@@ -122,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         run_evals=args.evals > 0,
         normalize_observations=not args.no_normalize,
         stagger_episodes=args.stagger,
+        gae_lambda=args.gae_lambda,
         **({} if args.discounting is None else {"discounting": args.discounting}),
     )
     with tempfile.TemporaryDirectory() as folder:

@@ -368,10 +368,11 @@ def test_peg_privileged_ppo_trains_and_scores_beside_the_heuristic(tmp_path):
         *("--timesteps", "640", "--envs", "4", "--evals", "0", "--worlds", "2", "--steps", "5"),
         *("--hole-error", "2"),  # the blurred bound: the same run through HoleBelief
         *("--unroll-length", "5", "--entropy-cost", "0.01", "--stagger", "--discounting", "0.9"),
+        *("--gae-lambda", "0.5"),
         tmp_path=tmp_path,
     )
     assert result["unroll_length"] == 5 and result["entropy_cost"] == 0.01 and result["stagger"]
-    assert result["discounting"] == 0.9
+    assert result["discounting"] == 0.9 and result["gae_lambda"] == 0.5
     ppo_row, heuristic = result["rows"]
     assert ppo_row["policy"] == "ppo-privileged" and heuristic["policy"] == "heuristic"
     assert ppo_row["train_seconds"] > 0 and ppo_row["eval_reward_curve"]

@@ -311,6 +311,8 @@ def test_bad_ppo_configs_are_refused_before_training():
         dataclasses.replace(TINY, select="best").validate()
     with pytest.raises(ValueError, match="needs brax's evaluations"):
         dataclasses.replace(TINY, select="best_eval", run_evals=False).validate()
+    with pytest.raises(ValueError, match="gae_lambda"):
+        dataclasses.replace(TINY, gae_lambda=1.5).validate()
 
 
 def test_the_best_checkpoint_is_the_one_brax_scored_highest(tmp_path):

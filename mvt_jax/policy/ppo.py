@@ -82,6 +82,7 @@ class PPOConfig:
     late_from: float = 0.75
     entropy_cost: float = 1e-3
     discounting: float = 0.9
+    gae_lambda: float = 0.95  # brax's default: lower leans less on the value at an unroll's end
     normalize_observations: bool = True
     policy_layers: tuple[int, ...] = (64, 64)
     value_layers: tuple[int, ...] = (64, 64)
@@ -145,6 +146,7 @@ class PPOConfig:
         )
         require(self.max_grad_norm >= 0, "ppo.max_grad_norm must be >= 0 (0: no clipping)")
         require(0 < self.discounting <= 1, "ppo.discounting must be in (0, 1]")
+        require(0 <= self.gae_lambda <= 1, "ppo.gae_lambda must be in [0, 1]")
         devices = jax.local_device_count()
         require(
             self.num_envs % devices == 0,
@@ -438,6 +440,7 @@ def _brax_train(env, cfg, folder, seed, done_steps, target, learning_rate, resto
         max_grad_norm=cfg.max_grad_norm or None,
         entropy_cost=cfg.entropy_cost,
         discounting=cfg.discounting,
+        gae_lambda=cfg.gae_lambda,
         normalize_observations=cfg.normalize_observations,
         network_factory=network_factory(cfg),
         seed=seed + done_steps,  # a resumed run does not replay the same episodes
