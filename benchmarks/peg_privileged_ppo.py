@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument("--entropy-cost", type=float, default=ppo.PPOConfig.entropy_cost)
     parser.add_argument(
-        "--discounting", type=float, default=None, help="default: the peg PPO config's"
+        "--discounting", type=float, default=peg_pipeline.peg_ppo_config().discounting
     )
     parser.add_argument("--gae-lambda", type=float, default=ppo.PPOConfig.gae_lambda)
     parser.add_argument(
@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         normalize_observations=not args.no_normalize,
         stagger_episodes=args.stagger,
         gae_lambda=args.gae_lambda,
-        **({} if args.discounting is None else {"discounting": args.discounting}),
+        discounting=args.discounting,
     )
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
