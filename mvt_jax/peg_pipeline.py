@@ -7,7 +7,8 @@ proprio; `privileged`: the hole-relative state, the upper bound), then `evaluate
 beside the scripted heuristic and random actions by insertion success, and write report.md.
 A finished stage is reused when the folder is opened again; an interrupted collection resumes at
 its first missing shard, a representation from its last mid-training save (epoch_checkpoint)
-and PPO from its newest checkpoint.
+and PPO from its newest checkpoint. Once every representation is trained the dataset is not
+read again, so a run folder copied without data/ still resumes and finishes.
 """
 
 from __future__ import annotations
@@ -346,8 +347,23 @@ def representation_folder(folder: Path, name: str) -> Path:
     return folder / "representations" / name
 
 
-def stage_pretrain(folder: Path, cfg: PegTrainConfig, data: dict) -> dict[str, Path]:
-    """Trains (or reuses) every representation; returns {name: checkpoint folder}."""
+DATASET_SUMMARY = "dataset.txt"  # summarise_dataset's lines, for runs resumed without the data
+
+
+def saved_dataset_summary(folder: Path, cfg: PegTrainConfig) -> str | None:
+    """The dataset's summary when no stage left needs the dataset itself (every representation
+    trained, the summary saved), else None. The shards are then neither read back (tens of
+    seconds and GBs of memory at the `gpu` preset) nor needed on disk."""
+    path = folder / DATASET_SUMMARY
+    trained = all(
+        (representation_folder(folder, r) / "finished.json").exists() for r in cfg.representations
+    )
+    return path.read_text() if trained and path.exists() else None
+
+
+def stage_pretrain(folder: Path, cfg: PegTrainConfig, data: dict | None) -> dict[str, Path]:
+    """Trains (or reuses) every representation; returns {name: checkpoint folder}. data may be
+    None only when every representation is already trained."""
     done = {}
     for name in cfg.representations:
         out = representation_folder(folder, name)
@@ -671,9 +687,15 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
     require(stop_after in STAGES, f"stop_after must be one of {STAGES}, got {stop_after!r}")
     print(f"run folder: {folder}")
     with StageClock(folder) as clock:
-        with clock.stage("collect"):
-            data = stage_collect(folder, cfg)
-        summary = summarise_dataset(data, cfg)
+        summary = None if stop_after == "collect" else saved_dataset_summary(folder, cfg)
+        if summary is None:
+            with clock.stage("collect"):
+                data = stage_collect(folder, cfg)
+            summary = summarise_dataset(data, cfg)
+            files.write_text(folder / DATASET_SUMMARY, summary)
+        else:
+            data = None
+            print(f"[collect] skipped: every representation is trained ({DATASET_SUMMARY})")
         print(summary)
         if stop_after == "collect":
             return folder

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import jax
@@ -38,6 +39,7 @@ def test_train_writes_a_complete_peg_run_folder(peg_run):
         "report.md",
         "data/peg/shard-00000.npz",
         "data/peg/shard-00001.json",
+        peg_pipeline.DATASET_SUMMARY,
         "representations/full/model.json",
         "representations/full/finished.json",
         "figures/full.png",
@@ -68,12 +70,38 @@ def test_a_second_run_on_the_folder_reuses_every_stage(peg_run, capsys):
     assert train_cli.main(argv) == 0
     out = capsys.readouterr().out
     for line in (
-        "[collect] reusing 2 of 2 shards",
+        "[collect] skipped: every representation is trained",
         "[pretrain] reusing",
         "[ppo] reusing",
         "[eval] reusing",
     ):
         assert line in out
+    assert (run / peg_pipeline.DATASET_SUMMARY).read_text() in out  # the first run's summary
+
+
+def test_a_run_resumes_without_its_dataset_once_the_representations_are_trained(
+    peg_run, tmp_path, capsys
+):
+    """The shards are not read again (nor needed) after pretraining; without the saved summary
+    (a folder from before it was saved) the dataset is collected again, as before."""
+    run, _ = peg_run
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("data"))
+    (copy / "report.md").unlink()
+    argv = ["--preset", "cpu-smoke", "--config.task=peg", f"--config.run_dir={copy}"]
+    capsys.readouterr()
+    assert train_cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "[collect] skipped" in out and "[eval] reusing" in out
+    assert not (copy / "data").exists()
+    assert "| ppo-latent-full |" in (copy / "report.md").read_text()
+    (copy / peg_pipeline.DATASET_SUMMARY).unlink()
+    assert train_cli.main(argv) == 0
+    assert "[collect] skipped" not in capsys.readouterr().out
+    assert (copy / "data" / "peg" / "shard-00001.npz").exists()
+    assert (copy / peg_pipeline.DATASET_SUMMARY).read_text() == (
+        run / peg_pipeline.DATASET_SUMMARY
+    ).read_text()
 
 
 def test_an_interrupted_collection_resumes_at_its_missing_shard(peg_run, tmp_path):
