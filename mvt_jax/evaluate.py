@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env
+from tqdm import tqdm
 
 from envs.group_orientation import HEADING_ERROR, GroupConfig, expert_action, random_action
 from mvt_jax.config import require
@@ -42,6 +43,8 @@ def uniform_random_policy(cfg: GroupConfig) -> Policy:
 # An action function on one world's whole State (scripted experts read more than obs).
 StateAct = Callable[[object, jax.Array], jax.Array]
 
+CPU_CHUNK = 64  # runs per call of policy_rollouts' program on a CPU (see there)
+
 
 def policy_rollouts(
     env: Env,
@@ -50,6 +53,7 @@ def policy_rollouts(
     runs: int,
     steps: int,
     record: Callable[[object], jax.Array],
+    chunk: int | None = None,
 ) -> np.ndarray:
     """record(state) after every step of `runs` runs of every policy -> [policies, runs, steps].
 
@@ -59,9 +63,21 @@ def policy_rollouts(
     env step is compiled once rather than once per policy, and, the index being the same for
     every world, each step runs only the chosen policy (a switch on a per-world index would
     run every policy's encoder for every world).
+
+    The runs go through that program `chunk` at a time (each run keeps its own key, so the
+    chunking does not change which worlds are met), with a progress bar when there are
+    several chunks. By default all at once on an accelerator, where parallel worlds cost
+    little, and CPU_CHUNK at a time on a CPU, where the cost grows with the runs: 1,024 peg
+    episodes of 8 policies took 40 min on 2 cores as one silent call.
     """
     if runs < 1 or steps < 1:
         raise ValueError(f"runs and steps must be >= 1, got runs={runs}, steps={steps}")
+    if chunk is None:
+        chunk = CPU_CHUNK if jax.default_backend() == "cpu" else runs
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    chunks = -(-runs // min(chunk, runs))
+    size = -(-runs // chunks)  # equal chunks (one compile), the last padded by < chunks runs
     branches = list(acts)
 
     def run(index, key):
@@ -79,7 +95,14 @@ def policy_rollouts(
     def every(keys):
         return jax.lax.map(lambda i: jax.vmap(run, (None, 0))(i, keys), jnp.arange(len(branches)))
 
-    return np.asarray(every(jax.random.split(rng, runs)))
+    keys = jax.random.split(rng, runs)
+    keys = jnp.concatenate([keys, keys[: chunks * size - runs]])
+    done = []
+    with tqdm(total=runs, desc="rollouts", unit="run", leave=False, disable=chunks == 1) as bar:
+        for start in range(0, chunks * size, size):
+            done.append(np.asarray(every(keys[start : start + size])))
+            bar.update(min(size, runs - start))
+    return np.concatenate(done, axis=1)[:, :runs]
 
 
 def _on_observation(policy: Policy) -> StateAct:

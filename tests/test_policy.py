@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from target_env import TINY, TargetEnv
 
-from mvt_jax import compat, files, group_study, pretrain
+from mvt_jax import compat, evaluate, files, group_study, pretrain
 from mvt_jax.data.group import to_uint8
 from mvt_jax.models.conv_vae import VAE
 from mvt_jax.policy import ppo
@@ -288,6 +288,33 @@ def test_a_late_learning_rate_trains_a_second_phase_from_the_first_one_s_checkpo
     assert int(second.name.removeprefix("from-")) >= 20_000
     assert ppo.latest_checkpoint(tmp_path)[1] == steps[-1]
     assert evaluations(records)[-1]["eval/episode_reward"] > -2.0, records[-1]
+
+
+def test_rollouts_in_chunks_meet_the_same_worlds_and_compile_once():
+    """7 runs 3 at a time (3 chunks, the last padded) give exactly the one-call result, from as
+    many traces of the program as the one call."""
+    env, traces = TargetEnv(), {"whole": 0, "chunked": 0}
+
+    def reward(name):
+        def record(state):
+            traces[name] += 1  # at trace time only
+            return state.reward
+
+        return record
+
+    acts = [
+        lambda state, key: state.obs["state"] + 0.1,
+        lambda state, key: jax.random.uniform(key, (1,)),
+    ]
+    rng = jax.random.PRNGKey(3)
+    whole = evaluate.policy_rollouts(env, acts, rng, 7, 4, reward("whole"), chunk=7)
+    chunked = evaluate.policy_rollouts(env, acts, rng, 7, 4, reward("chunked"), chunk=3)
+    assert chunked.shape == (2, 7, 4)
+    np.testing.assert_array_equal(chunked, whole)
+    np.testing.assert_allclose(whole[0], -0.01, rtol=1e-5)  # the first is off by 0.1 every step
+    assert traces["chunked"] == traces["whole"] >= 1
+    with pytest.raises(ValueError, match="chunk must be >= 1"):
+        evaluate.policy_rollouts(env, acts, rng, 7, 4, reward("whole"), chunk=0)
 
 
 def test_bad_ppo_configs_are_refused_before_training():
