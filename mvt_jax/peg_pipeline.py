@@ -687,15 +687,15 @@ def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Pa
     require(stop_after in STAGES, f"stop_after must be one of {STAGES}, got {stop_after!r}")
     print(f"run folder: {folder}")
     with StageClock(folder) as clock:
-        summary = None if stop_after == "collect" else saved_dataset_summary(folder, cfg)
-        if summary is None:
-            with clock.stage("collect"):
+        with clock.stage("collect"):  # timed even when skipped, as every reused stage is
+            summary = None if stop_after == "collect" else saved_dataset_summary(folder, cfg)
+            if summary is None:
                 data = stage_collect(folder, cfg)
-            summary = summarise_dataset(data, cfg)
-            files.write_text(folder / DATASET_SUMMARY, summary)
-        else:
-            data = None
-            print(f"[collect] skipped: every representation is trained ({DATASET_SUMMARY})")
+                summary = summarise_dataset(data, cfg)
+                files.write_text(folder / DATASET_SUMMARY, summary)
+            else:
+                data = None
+                print(f"[collect] skipped: every representation is trained ({DATASET_SUMMARY})")
         print(summary)
         if stop_after == "collect":
             return folder
