@@ -25,6 +25,7 @@ from mvt_jax.models.multimodal import (
     MultimodalConfig,
     MultimodalModel,
     expert_disagreement,
+    kl_divergence,
     product_of_experts,
     representation_loss,
 )
@@ -125,6 +126,44 @@ def test_product_of_experts_hand_computed():
     np.testing.assert_allclose(expert_disagreement(means, variances, mean), np.log1p(59 / 16))
     agreeing = jnp.array([[[2.0]], [[2.0]]])
     np.testing.assert_allclose(expert_disagreement(agreeing, variances, 2.0), 0.0)
+
+
+def test_kl_is_zero_at_the_prior_and_hand_computed_elsewhere():
+    zero = kl_divergence(jnp.zeros((3, 4)), jnp.ones((3, 4)))
+    np.testing.assert_allclose(zero, 0.0, atol=1e-7)
+    # Per dim 0.5 (var + mean^2 - 1 - log var): mean 1, var 1: 0.5; mean 0, var e: (e - 2) / 2.
+    mean, var = jnp.array([[1.0, 0.0]]), jnp.array([[1.0, np.e]])
+    np.testing.assert_allclose(kl_divergence(mean, var), 0.5 + (np.e - 2.0) / 2.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "ablation, removed", [("no_haptics", ("ft",)), ("no_vision", ("rgb", "depth"))]
+)
+def test_a_modality_switched_off_gets_no_gradient(peg_data, ablation, removed):
+    """The loss's gradient with respect to each input: nonzero for every modality of the full
+    model, exactly zero for the ones an ablation switches off (and nonzero for the rest)."""
+    from mvt_jax.peg_pipeline import ABLATIONS
+    from mvt_jax.peg_representation import RepresentationConfig
+
+    batch = jax.tree.map(jnp.asarray, batch_of(peg_data, np.arange(4)))
+    inputs = ("rgb", "depth", "ft", "proprio")
+
+    def input_grads(cfg):
+        model = MultimodalModel(cfg.model)
+        params = model.init(jax.random.PRNGKey(0), batch, jax.random.PRNGKey(1))["params"]
+        loss_fn = representation_loss(model, cfg.weights)
+
+        def loss(x):
+            return loss_fn(params, {**batch, **x}, jax.random.PRNGKey(2))[0]
+
+        x = {k: batch[k].astype(jnp.float32) for k in inputs}
+        return {k: float(jnp.abs(g).sum()) for k, g in jax.jit(jax.grad(loss))(x).items()}
+
+    full = RepresentationConfig()
+    assert all(v > 0 for v in input_grads(full).values())
+    grads = input_grads(ABLATIONS[ablation](full))
+    for k in inputs:
+        assert (grads[k] == 0.0) == (k in removed), (k, grads[k])
 
 
 def test_ft_encoder_is_causal():
@@ -335,20 +374,44 @@ def test_reconstruction_baseline_decodes_its_inputs_and_learns(peg_data):
 
 @pytest.fixture(scope="module")
 def trained(peg_data, tmp_path_factory):
-    """(config, params, history, log records, folder) of 2 epochs on the small batch."""
-    from mvt_jax.peg_representation import RepresentationConfig, train
+    """(config, params, history, log records, folder, loss traces so far at each log record)
+    of 2 epochs on the small batch."""
+    from mvt_jax import peg_representation
 
-    cfg = RepresentationConfig(batch_size=8, epochs=2, learning_rate=1e-3)
+    loss_traces, traces_at_record = [], []
+    plain_loss = peg_representation.representation_loss
+
+    def counting_loss(model, weights):  # counts the loss's traces (train step, validation)
+        loss = plain_loss(model, weights)
+        return lambda *args: loss_traces.append(1) or loss(*args)
+
+    def log(record):
+        records.append(record)
+        traces_at_record.append(len(loss_traces))
+
+    cfg = peg_representation.RepresentationConfig(batch_size=8, epochs=2, learning_rate=1e-3)
     records, folder = [], tmp_path_factory.mktemp("rep")
-    params, history = train(peg_data, cfg, folder, log=records.append)
-    return cfg, params, history, records, folder
+    peg_representation.representation_loss = counting_loss
+    try:
+        params, history = peg_representation.train(peg_data, cfg, folder, log=log)
+    finally:
+        peg_representation.representation_loss = plain_loss
+    return cfg, params, history, records, folder, traces_at_record
+
+
+def test_training_traces_its_step_and_validation_once(trained):
+    """The second epoch compiles nothing new: the loss was traced as often after it as after
+    the first (once for the train step, once for validation)."""
+    *_, traces_at_record = trained
+    first, second = traces_at_record[:2]
+    assert first >= 2 and second == first
 
 
 def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, trained):
     from envs.peg_insertion import PROPRIO_POSE
     from mvt_jax.peg_representation import auroc, load_representation
 
-    _, params, history, records, folder = trained
+    _, params, history, records, folder, _ = trained
     assert len(history) == 2 and records[:2] == history
     probe = records[2]  # after training: the hole probe of the kept params, also in model.json
     for name in ("latent", "proprio_only", "depth_pixels", "mean"):
@@ -384,7 +447,7 @@ def test_a_training_killed_between_epochs_resumes_to_the_params_of_one_never_kil
     from mvt_jax.epoch_checkpoint import EpochCheckpoint
     from mvt_jax.peg_representation import train
 
-    cfg, expected, expected_history, _, _ = trained
+    cfg, expected, expected_history, *_ = trained
 
     def killed_at_epoch_1(record):
         if record.get("epoch") == 1:
@@ -418,7 +481,7 @@ def test_the_standalone_command_resumes_a_killed_training_and_discards_other_set
     from mvt_jax import files
     from mvt_jax import peg_representation as rep
 
-    cfg, expected, _, _, _ = trained
+    cfg, expected, *_ = trained
     monkeypatch.setattr(rep, "collect", lambda env, data_cfg, seed: peg_data)
     every_epoch = rep.EpochCheckpoint.of_model
     monkeypatch.setattr(
