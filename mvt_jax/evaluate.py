@@ -65,10 +65,12 @@ def policy_rollouts(
     run every policy's encoder for every world).
 
     The runs go through that program `chunk` at a time (each run keeps its own key, so the
-    chunking does not change which worlds are met), with a progress bar when there are
-    several chunks. By default all at once on an accelerator, where parallel worlds cost
-    little, and CPU_CHUNK at a time on a CPU, where the cost grows with the runs: 1,024 peg
-    episodes of 8 policies took 40 min on 2 cores as one silent call.
+    chunking does not change which worlds are met; float rounding may differ with the batch
+    size, and contact amplifies it: 1,024 peg episodes in chunks of 64 scored within 0.3
+    points of one call), with a progress bar when there are several chunks. By default all
+    at once on an accelerator, where parallel worlds cost little, and CPU_CHUNK at a time on
+    a CPU, where the cost grows with the runs: those 1,024 peg episodes of 8 policies took
+    40 min on 2 cores as one silent call.
     """
     if runs < 1 or steps < 1:
         raise ValueError(f"runs and steps must be >= 1, got runs={runs}, steps={steps}")
