@@ -1,6 +1,7 @@
 """Run every benchmark script, append their numbers to RESULTS.md and draw the scaling plot.
 
   python benchmarks/run_all.py [--profile cpu|gpu] [--only NAME ...] [--out DIR] [--no-append]
+                               [--timeout S] [--budget S]
   python benchmarks/run_all.py --plot A.json B.json ... [--figure PATH]   # draw only
 
 Each script runs in its own process (so one compile cache or OOM does not bleed into the next)
@@ -11,7 +12,9 @@ table of every row (compile and run times as the script reports them, apart). Fi
 `scaling.png` in --out: throughput (every `*_per_s` column) and peak accelerator memory against
 the number of worlds, log-log, one panel per script that sweeps worlds. `--plot` draws it from
 JSON files measured before (benchmarks/measured/ keeps the GPU ones), so a sweep the device time
-of one session cannot hold is drawn whole from several calls.
+of one session cannot hold is drawn whole from several calls. `--budget` bounds the whole run (a
+lent machine's call limit): each script gets what is left of it, and one that no time is left for
+is reported as not run, so the sections and rows of those that ran still land.
 
 The `cpu` profile is sized to finish in minutes on a laptop (it checks that everything runs, its
 speeds are not the project's figures); `gpu` is the sweep the goals are stated for.
@@ -26,6 +29,7 @@ import shlex
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -98,6 +102,31 @@ def run_script(script: str, args: str, out: Path, timeout: float) -> dict:
     if failed:
         result["failed"] = failed
     return result
+
+
+# A script started with less than this left of --budget could not even import jax and compile.
+MIN_SCRIPT_SECONDS = 20.0
+
+
+def run_scripts(scripts: dict, out: Path, timeout: float, budget: float | None) -> list[dict]:
+    """Runs the scripts in order, each within `timeout` and what is left of `budget`."""
+    start = time.monotonic()
+    results = []
+    for script, args in scripts.items():
+        left = timeout if budget is None else min(timeout, budget - (time.monotonic() - start))
+        if left < MIN_SCRIPT_SECONDS:
+            command = f"python benchmarks/{script} {args}"
+            print(f"[run_all] not run (budget spent): {command}", flush=True)
+            results.append(
+                dict(
+                    benchmark=Path(script).stem,
+                    command=command,
+                    failed=f"not run: {left:.0f} s of the {budget:g} s budget left",
+                )
+            )
+            continue
+        results.append(run_script(script, args, out, round(left)))
+    return results
 
 
 def _cell(value) -> str:
@@ -285,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-append", action="store_true", help="do not touch RESULTS.md")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per script")
     parser.add_argument(
+        "--budget", type=float, help="seconds for the whole run (default: no bound but --timeout)"
+    )
+    parser.add_argument(
         "--plot",
         nargs="+",
         type=Path,
@@ -310,7 +342,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"unknown benchmarks {sorted(unknown)}; choose from {sorted(scripts)}")
         scripts = {k: v for k, v in scripts.items() if k in wanted}
     args.out.mkdir(parents=True, exist_ok=True)
-    results = [run_script(s, a, args.out, args.timeout) for s, a in scripts.items()]
+    if args.budget is not None and args.budget <= 0:
+        parser.error("--budget must be positive")
+    results = run_scripts(scripts, args.out, args.timeout, args.budget)
     (args.out / "all.json").write_text(json.dumps(results, indent=2))
     if not args.no_append:
         text = "\n## Benchmark suite run\n\n" + "\n".join(

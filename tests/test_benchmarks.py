@@ -8,6 +8,7 @@ import json
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -306,6 +307,30 @@ def test_run_all_keeps_the_rows_a_timed_out_script_measured(tmp_path):
     section = run_all.markdown_section(result, "jax 0")
     assert "Did not finish: timeout 5s (the rows it measured first:)" in section
     assert "| 4 | 40 |" in section
+
+
+def test_run_all_budget_cuts_the_running_script_and_reports_the_rest_as_not_run(
+    tmp_path, monkeypatch
+):
+    """--budget bounds the whole run: the slow script gets what is left, the next none."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import run_all
+
+    slow, fake = tmp_path / "slow.py", tmp_path / "fake.py"
+    slow.write_text(SLOW_BENCHMARK)
+    fake.write_text(FAKE_BENCHMARK)
+    monkeypatch.setattr(run_all, "MIN_SCRIPT_SECONDS", 2.0)
+    out = tmp_path / "out"
+    out.mkdir()
+    scripts = {str(slow): "", str(fake): "--worlds 4"}
+    started = time.monotonic()
+    first, second = run_all.run_scripts(scripts, out, timeout=600, budget=6)
+    assert time.monotonic() - started < 30  # not the slow script's 60 s
+    assert first["failed"] == "timeout 6s" and first["rows"] == [{"worlds": 4, "steps_per_s": 40.0}]
+    assert second["failed"].startswith("not run: ") and "of the 6 s budget left" in second["failed"]
+    assert "rows" not in second and (out / "fake.json").exists() is False
+    section = run_all.markdown_section(second, "jax 0")
+    assert "Did not finish: not run" in section
 
 
 def test_peg_pretrain_throughput_runs_and_its_peer_is_the_same_network(tmp_path):
