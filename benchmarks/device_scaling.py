@@ -120,9 +120,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.child == "query":
         import jax
 
-        print(
-            RESULT + json.dumps({"platform": jax.default_backend(), "devices": jax.device_count()})
-        )
+        device = jax.devices()[0]
+        found = {
+            "platform": jax.default_backend(),
+            "devices": jax.device_count(),
+            "device": f"{device.platform}: {device.device_kind} x{jax.device_count()}",
+        }
+        print(RESULT + json.dumps(found))
         return 0
     if args.child:
         print(RESULT + json.dumps(measure(args.child, args)), flush=True)
@@ -145,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
 
     head = {
         "benchmark": "device_scaling",
+        "device": found["device"],  # as timing.header names it (this process has no backend)
         "platform": platform,
         "command": "python " + " ".join([sys.argv[0], *forwarded]),
         "per_device": {"pretrain_batch": args.pretrain_batch, "ppo_envs": args.ppo_envs},

@@ -35,7 +35,14 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
-from timing import Results, compile_timed, header, peak_memory_bytes, timed
+from timing import (
+    Results,
+    compile_timed,
+    header,
+    peak_memory_bytes,
+    program_memory_bytes,
+    timed,
+)
 
 from envs.primitives import FREE_BODIES, primitives_xml
 from mvt_jax.render import RenderConfig, Renderer
@@ -136,11 +143,15 @@ def opengl_images_per_s(model: mujoco.MjModel, size: int, frames: int) -> dict:
 
 
 def _measure(make_loop, data, reps):
+    """(compile s, run s, error, program memory bytes); the memory is known once compiled, so a
+    loop that runs out of memory still reports what it asked for."""
+    compile_s = memory = None
     try:
         compiled, compile_s = compile_timed(make_loop, data)
-        return compile_s, timed(compiled, data, reps=reps), None
+        memory = program_memory_bytes(compiled)
+        return compile_s, timed(compiled, data, reps=reps), None, memory
     except Exception as exc:  # noqa: BLE001 - out of memory at the largest sizes, say so
-        return None, None, f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+        return compile_s, None, f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}", memory
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -165,13 +176,18 @@ def main(argv: list[str] | None = None) -> int:
         for worlds in args.worlds:
             data = batched_data(model, worlds)
             row = {"size": size, "worlds": worlds, "frames": args.frames, **gl}
-            c, r, err = _measure(ours(renderer, data, args.frames), data, args.reps)
-            row.update(compile_s=c, run_s=r, error=err)
+            c, r, err, mem = _measure(ours(renderer, data, args.frames), data, args.reps)
+            row.update(compile_s=c, run_s=r, error=err, program_memory_bytes=mem)
             if r:
                 row["images_per_s"] = worlds * args.frames / r
             if not args.no_mjx_ray:
-                c, r, err = _measure(mjx_ray_depth(model, size, args.frames), data, args.reps)
-                row.update(mjx_ray_compile_s=c, mjx_ray_run_s=r, mjx_ray_error=err)
+                c, r, err, mem = _measure(mjx_ray_depth(model, size, args.frames), data, args.reps)
+                row.update(
+                    mjx_ray_compile_s=c,
+                    mjx_ray_run_s=r,
+                    mjx_ray_error=err,
+                    mjx_ray_program_memory_bytes=mem,
+                )
                 if r:
                     row["mjx_ray_depth_images_per_s"] = worlds * args.frames / r
                     if row.get("images_per_s"):

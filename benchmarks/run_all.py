@@ -4,17 +4,18 @@
                                [--timeout S] [--budget S]
   python benchmarks/run_all.py --plot A.json B.json ... [--figure PATH]   # draw only
 
-Each script runs in its own process (so one compile cache or OOM does not bleed into the next)
-with the profile's arguments and `--json`; a script that fails is reported with its exit status
-and the tail of its output, and the others still run. Then, unless --no-append, one section per
-script goes to the end of RESULTS.md: date, device, jax / mujoco versions, the exact command, a
-table of every row (compile and run times as the script reports them, apart). Finally
-`scaling.png` in --out: throughput (every `*_per_s` column) and peak accelerator memory against
-the number of worlds, log-log, one panel per script that sweeps worlds. `--plot` draws it from
-JSON files measured before (benchmarks/measured/ keeps the GPU ones), so a sweep the device time
-of one session cannot hold is drawn whole from several calls. `--budget` bounds the whole run (a
-lent machine's call limit): each script gets what is left of it, and one that no time is left for
-is reported as not run, so the sections and rows of those that ran still land.
+Each script runs in its own process (so one compile cache or OOM does not bleed into the next) with
+the profile's arguments and `--json`; a script that fails is reported with its exit status and the
+tail of its output, and the others still run. Then, unless --no-append, one section per script goes
+to the end of RESULTS.md: date, device, jax / mujoco versions, the exact command, a table of every
+row (compile and run times as the script reports them, apart). Finally `scaling.png` in --out:
+throughput (every `*_per_s` column) and accelerator memory (the process's peak so far, and each
+program's own where a script reports it) against the number of worlds, log-log, one panel per
+script that sweeps worlds. `--plot` draws it from JSON files measured before (benchmarks/measured/
+keeps the GPU ones), so a sweep the device time of one session cannot hold is drawn whole from
+several calls. `--budget` bounds the whole run (a lent machine's call limit): each script gets what
+is left of it, and one that no time is left for is reported as not run, so the sections and rows of
+those that ran still land.
 
 The `cpu` profile is sized to finish in minutes on a laptop (it checks that everything runs, its
 speeds are not the project's figures); `gpu` is the sweep the goals are stated for.
@@ -68,6 +69,9 @@ PROFILES = {
     },
 }
 
+
+# Row columns ending so hold one compiled program's memory (benchmarks/timing.py).
+PROGRAM_MEMORY = "program_memory_bytes"
 
 # Row fields that tell one curve of a sweep from another (Playground peer rows carry their env).
 GROUP_KEYS = ("size", "shape", "images", "encoder", "playground")
@@ -266,12 +270,19 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
         ]
         if mem:
             # The process's peak so far (timing.peak_memory_bytes): points, not a curve.
-            axes[1][col].plot(*zip(*sorted(mem), strict=True), "s", color="k")
+            axes[1][col].plot(*zip(*sorted(mem), strict=True), "s", color="k", label="process peak")
+        # Each program's own memory (timing.program_memory_bytes), a curve per series.
+        program_keys = sorted({k for row in rows for k in row if k.endswith(PROGRAM_MEMORY)})
+        for label, pts, _ in _series(rows, program_keys):
+            worlds, used = zip(*pts, strict=True)
+            axes[1][col].plot(worlds, [b / 2**30 for b in used], "^-", label=label, ms=4)
+        if axes[1][col].has_data():
+            axes[1][col].legend(fontsize=6, loc="upper left", frameon=False)
         else:
             axes[1][col].text(
                 0.5,
                 0.5,
-                "peak memory not reported\n(CPU backend)",
+                "memory not reported\n(CPU backend)",
                 ha="center",
                 va="center",
                 transform=axes[1][col].transAxes,
@@ -284,7 +295,7 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
         legend.legend(handles, labels, fontsize=7, loc="upper center", ncol=1, frameon=False)
         axes[1][col].set_xlabel("worlds")
         top.set_ylabel("per second (dashed: a peer at its own batch)")
-        axes[1][col].set_ylabel("peak accelerator memory (GiB)")
+        axes[1][col].set_ylabel("accelerator memory (GiB)")
         for ax in axes[:2, col]:
             ax.set_xscale("log")
             if ax.has_data():

@@ -39,6 +39,26 @@ def peak_memory_bytes() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
+def program_memory_bytes(compiled) -> int | None:
+    """The device memory XLA assigned to one compiled program: arguments, outputs and
+    temporaries (aliased buffers once). Unlike peak_memory_bytes it belongs to this program
+    alone, so a sweep's rows compare, and it is known before the program runs: one that then
+    fails out of memory still says what it asked for. None where the backend does not say."""
+    try:
+        stats = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend or jax version implements it
+        return None
+    if stats is None:
+        return None
+    used = (
+        stats.argument_size_in_bytes
+        + stats.output_size_in_bytes
+        + stats.temp_size_in_bytes
+        - stats.alias_size_in_bytes
+    )
+    return int(used)
+
+
 def header(benchmark: str, **fields) -> dict:
     device = jax.devices()[0]
     return {

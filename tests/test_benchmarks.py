@@ -38,7 +38,23 @@ def test_render_throughput_runs(tmp_path):
     assert row["error"] is None and row["images_per_s"] > 0
     assert row["mjx_ray_depth_images_per_s"] > 0
     assert row["ratio_to_mjx_ray"] > 0
+    assert row["program_memory_bytes"] > 0 and row["mjx_ray_program_memory_bytes"] > 0
     assert result["visible_geoms"] == 16
+
+
+def test_program_memory_counts_arguments_outputs_and_donated_buffers_once():
+    """Hand-computed: 1,000 float32 in and out is 8,000 bytes; donated, the output reuses the
+    argument's buffer, 4,000."""
+    sys.path.insert(0, str(BENCHMARKS))
+    import jax
+    import jax.numpy as jnp
+    from timing import program_memory_bytes
+
+    x = jnp.ones(1000, jnp.float32)
+    assert program_memory_bytes(jax.jit(lambda v: v * 2).lower(x).compile()) == 8000
+    donated = jax.jit(lambda v: v * 2, donate_argnums=0).lower(x).compile()
+    assert program_memory_bytes(donated) == 4000
+    assert program_memory_bytes(object()) is None  # no memory_analysis: not reported
 
 
 def test_render_stages_times_every_stage_of_the_renderer(tmp_path):
@@ -356,7 +372,7 @@ def test_device_scaling_measures_each_device_count_in_its_own_process(tmp_path):
         *("--devices", "1", "2", "--work", "pretrain", "--pretrain-batch", "2", "--steps", "1"),
         tmp_path=tmp_path,
     )
-    assert result["platform"] == "cpu"
+    assert result["platform"] == "cpu" and result["device"].startswith("cpu: ")  # RESULTS names it
     rows = result["rows"]
     assert all("error" not in row for row in rows), rows
     assert [(r["work"], r["devices"], r["batch"]) for r in rows] == [
