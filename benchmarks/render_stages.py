@@ -22,7 +22,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import mujoco
-from render_throughput import CAMERA, _nudged, batched_data
+from render_throughput import CAMERAS, _nudged, batched_data
 from timing import Results, compile_timed, header, timed
 
 from envs.primitives import primitives_xml
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     model = mujoco.MjModel.from_xml_string(primitives_xml(numslices=28))
-    cfg = RenderConfig(camera=CAMERA, height=args.size, width=args.size)
+    cfg = RenderConfig(camera=CAMERAS["primitives"], height=args.size, width=args.size)
     renderer = Renderer(model, cfg)
     carried = Renderer(model, dataclasses.replace(cfg, carry_surface=True))
     named = stages(renderer, carried)

@@ -3,16 +3,19 @@
   python benchmarks/render_throughput.py                                   # GPU sizes
   python benchmarks/render_throughput.py --worlds 8 --sizes 32 --frames 2  # CPU-sized check
 
-Scene: the 16-geom still-life of envs/primitives.py (every primitive type, two free bodies whose
-poses differ per world), seen by its "side" camera. For each (image size, number of worlds), one
-jitted program renders `--frames` frames of every world in a lax.scan (each frame nudges every
-pose so nothing is loop-invariant, and a sum over every output keeps each pixel live). Compile
-time (lower + compile) and run time are reported apart; run time is the median of `--reps` calls.
+Scenes (`--scenes`, a curve each on the scaling plot): `primitives`, the 16-geom still-life of
+envs/primitives.py (every primitive type, two free bodies whose poses differ per world) seen by its
+"side" camera; or `peg`, the peg env's scene (envs/peg_insertion.py, `--peg-shape`: table, hole
+floor and walls, wrist, sensor and peg) seen by its "front" camera, the wrist's joints offset at
+random per world. For each (image size, number of worlds), one jitted program renders `--frames`
+frames of every world in a lax.scan (each frame nudges every pose so nothing is loop-invariant, and
+a sum over every output keeps each pixel live). Compile time (lower + compile) and run time are
+reported apart; run time is the median of `--reps` calls.
 
 Peers, in the same run:
 - vmapped `mjx.ray` producing depth alone (one ray per pixel, vmapped over pixels and worlds),
-  timed the same way. It skips the two cylinders (mjx.ray ignores cylinders), so it does a little
-  less work than ours.
+  timed the same way. In the still-life it skips the two cylinders (mjx.ray ignores cylinders),
+  so it does a little less work than ours; the peg scene has none.
 - MuJoCo's own OpenGL renderer (`mujoco.Renderer`, one context, this machine's MUJOCO_GL; no
   shadows, no multisampling) drawing RGB, depth and segmentation of one world, 3 passes per image.
 Ours draws without shadows here (RenderConfig.shadows=False, the default).
@@ -44,23 +47,39 @@ from timing import (
     timed,
 )
 
+from envs.peg_insertion import PEG_SHAPES, PegConfig, build_mjcf
 from envs.primitives import FREE_BODIES, primitives_xml
 from mvt_jax.render import RenderConfig, Renderer
 from mvt_jax.render.camera import pixel_rays
 from mvt_jax.render.renderer import scene_poses
 
-CAMERA = "side"
+CAMERAS = {"primitives": "side", "peg": "front"}
 
 
-def batched_data(model: mujoco.MjModel, worlds: int) -> mjx.Data:
-    """Poses of `worlds` still-lifes whose free bodies sit at random offsets and orientations."""
+def scene_model(scene: str, peg_shape: str) -> mujoco.MjModel:
+    """The scene's model. mjx.ray indexes the material table even for geoms without a material
+    and fails on a model that has none (the peg scene): one unused material lets the peer run
+    and changes no geom's colour."""
+    if scene == "primitives":
+        # MuJoCo's default tessellation (28 slices) for its renderer; ours draws exact surfaces.
+        return mujoco.MjModel.from_xml_string(primitives_xml(numslices=28))
+    spec = mujoco.MjSpec.from_string(build_mjcf(PegConfig(peg_shape=peg_shape)))
+    spec.add_material(name="mjx_ray_needs_one")
+    return spec.compile()
+
+
+def batched_data(model: mujoco.MjModel, worlds: int, scene: str = "primitives") -> mjx.Data:
+    """Poses of `worlds` scenes: the still-life's free bodies at random offsets and orientations,
+    or the peg scene's wrist joints (slides and a hinge) offset by up to 2 cm / 0.02 rad."""
     mx = mjx.put_model(model)
     base = jnp.asarray(model.qpos0)
 
     def one(key):
         k_pos, k_rot = jax.random.split(key)
         qpos = base
-        for b, body in enumerate(FREE_BODIES):
+        if scene == "peg":
+            qpos = base + jax.random.uniform(k_pos, base.shape, minval=-0.02, maxval=0.02)
+        for b, body in enumerate(FREE_BODIES if scene == "primitives" else ()):
             adr = int(model.jnt_qposadr[model.body(body).jntadr[0]])
             shift = jax.random.uniform(
                 jax.random.fold_in(k_pos, b), (3,), minval=-0.05, maxval=0.05
@@ -94,9 +113,9 @@ def ours(renderer: Renderer, data, frames: int):
     return loop
 
 
-def mjx_ray_depth(model: mujoco.MjModel, size: int, frames: int):
+def mjx_ray_depth(model: mujoco.MjModel, camera: str, size: int, frames: int):
     mx = mjx.put_model(model)
-    cam = model.camera(CAMERA).id
+    cam = model.camera(camera).id
     rays = jnp.asarray(pixel_rays(float(model.cam_fovy[cam]), size, size), jnp.float32)
 
     def depth(data):
@@ -113,7 +132,7 @@ def mjx_ray_depth(model: mujoco.MjModel, size: int, frames: int):
     return loop
 
 
-def opengl_images_per_s(model: mujoco.MjModel, size: int, frames: int) -> dict:
+def opengl_images_per_s(model: mujoco.MjModel, camera: str, size: int, frames: int) -> dict:
     if why := gl_backend.unavailable():
         return {"opengl_error": why}
     try:
@@ -125,7 +144,7 @@ def opengl_images_per_s(model: mujoco.MjModel, size: int, frames: int) -> dict:
         option.sitegroup[:] = 0
 
         def draw():
-            gl.update_scene(data, camera=CAMERA, scene_option=option)
+            gl.update_scene(data, camera=camera, scene_option=option)
             gl.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0  # ours draws no shadows here either
             gl.render()
             gl.enable_depth_rendering()
@@ -154,6 +173,31 @@ def _measure(make_loop, data, reps):
         return compile_s, None, f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}", memory
 
 
+def measure_row(model, camera: str, renderer: Renderer, data, args) -> dict:
+    """Ours and the mjx.ray peer over the same worlds: compile, run, images/s, memory."""
+    worlds = data.qpos.shape[0]
+    c, r, err, mem = _measure(ours(renderer, data, args.frames), data, args.reps)
+    row = dict(compile_s=c, run_s=r, error=err, program_memory_bytes=mem)
+    if r:
+        row["images_per_s"] = worlds * args.frames / r
+    if not args.no_mjx_ray:
+        c, r, err, mem = _measure(
+            mjx_ray_depth(model, camera, renderer.config.height, args.frames), data, args.reps
+        )
+        row.update(
+            mjx_ray_compile_s=c,
+            mjx_ray_run_s=r,
+            mjx_ray_error=err,
+            mjx_ray_program_memory_bytes=mem,
+        )
+        if r:
+            row["mjx_ray_depth_images_per_s"] = worlds * args.frames / r
+            if row.get("images_per_s"):
+                row["ratio_to_mjx_ray"] = row["images_per_s"] / row["mjx_ray_depth_images_per_s"]
+    row["peak_memory_bytes"] = peak_memory_bytes()
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--worlds", type=int, nargs="+", default=[1024, 4096, 16384])
@@ -162,41 +206,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--opengl-frames", type=int, default=200)
     parser.add_argument("--no-mjx-ray", action="store_true", help="skip the mjx.ray peer")
+    parser.add_argument(
+        "--scenes", nargs="+", choices=list(CAMERAS), default=["primitives"], help="in order"
+    )
+    parser.add_argument("--peg-shape", choices=PEG_SHAPES, default="square")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
 
-    # MuJoCo's default tessellation (28 slices) for its renderer; ours draws exact surfaces anyway.
-    model = mujoco.MjModel.from_xml_string(primitives_xml(numslices=28))
-    visible = int(sum(g.geom_ids.size for g in Renderer(model).scene.groups))
-    head = header("render_throughput", scene="envs/primitives.py", visible_geoms=visible)
-    results = Results(args.json, head)
-    for size in args.sizes:
-        renderer = Renderer(model, RenderConfig(camera=CAMERA, height=size, width=size))
-        gl = opengl_images_per_s(model, size, args.opengl_frames)
-        for worlds in args.worlds:
-            data = batched_data(model, worlds)
-            row = {"size": size, "worlds": worlds, "frames": args.frames, **gl}
-            c, r, err, mem = _measure(ours(renderer, data, args.frames), data, args.reps)
-            row.update(compile_s=c, run_s=r, error=err, program_memory_bytes=mem)
-            if r:
-                row["images_per_s"] = worlds * args.frames / r
-            if not args.no_mjx_ray:
-                c, r, err, mem = _measure(mjx_ray_depth(model, size, args.frames), data, args.reps)
-                row.update(
-                    mjx_ray_compile_s=c,
-                    mjx_ray_run_s=r,
-                    mjx_ray_error=err,
-                    mjx_ray_program_memory_bytes=mem,
-                )
-                if r:
-                    row["mjx_ray_depth_images_per_s"] = worlds * args.frames / r
-                    if row.get("images_per_s"):
-                        row["ratio_to_mjx_ray"] = (
-                            row["images_per_s"] / row["mjx_ray_depth_images_per_s"]
-                        )
-            row["peak_memory_bytes"] = peak_memory_bytes()
-            results.add(row)
-            del data
+    results = Results(args.json, header("render_throughput"))
+    for scene in args.scenes:
+        model = scene_model(scene, args.peg_shape)
+        camera = CAMERAS[scene]
+        visible = int(sum(g.geom_ids.size for g in Renderer(model).scene.groups))
+        named = {"scene": scene, "visible_geoms": visible}
+        if scene == "peg":
+            named["peg_shape"] = args.peg_shape
+        for size in args.sizes:
+            renderer = Renderer(model, RenderConfig(camera=camera, height=size, width=size))
+            gl = opengl_images_per_s(model, camera, size, args.opengl_frames)
+            for worlds in args.worlds:
+                data = batched_data(model, worlds, scene)
+                row = {**named, "size": size, "worlds": worlds, "frames": args.frames, **gl}
+                row.update(measure_row(model, camera, renderer, data, args))
+                results.add(row)
+                del data
     return 0
 
 

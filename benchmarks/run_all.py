@@ -41,7 +41,9 @@ PROFILES = {
     "cpu": {
         "group_env_throughput.py": "--worlds 4 16 --steps 5 --reps 2 --image-size 32",
         "group_compile_probe.py": "--worlds 4 --scan-steps 5 --image-size 32",
-        "render_throughput.py": "--worlds 2 8 --sizes 32 --frames 1 --reps 1 --opengl-frames 4",
+        "render_throughput.py": (
+            "--worlds 2 8 --sizes 32 --frames 1 --reps 1 --opengl-frames 4 --scenes primitives peg"
+        ),
         "peg_env_throughput.py": "--worlds 2 4 --steps 1 --reps 1 --c-worlds 8 --opengl-frames 4",
         "peg_heuristic_success.py": "--worlds 4 --steps 30",
         "peg_pretrain_throughput.py": "--sizes 64 --batch 4 --steps 2",
@@ -55,7 +57,10 @@ PROFILES = {
     "gpu": {
         "group_env_throughput.py": "--worlds 256 1024 4096 16384 65536 --steps 100 --reps 5",
         "group_compile_probe.py": "--worlds 1024",
-        "render_throughput.py": "--worlds 256 1024 4096 16384 --sizes 64 128",
+        # the peg scene is the one the mjx.ray probe figure was measured on
+        "render_throughput.py": (
+            "--worlds 256 1024 4096 16384 --sizes 64 128 --scenes primitives peg"
+        ),
         "peg_env_throughput.py": (
             "--worlds 256 1024 4096 16384 --shapes square triangle hexagon round semicircle"
         ),
@@ -74,7 +79,7 @@ PROFILES = {
 PROGRAM_MEMORY = "program_memory_bytes"
 
 # Row fields that tell one curve of a sweep from another (Playground peer rows carry their env).
-GROUP_KEYS = ("size", "shape", "images", "encoder", "playground")
+GROUP_KEYS = ("scene", "size", "shape", "images", "encoder", "playground")
 
 
 def run_script(script: str, args: str, out: Path, timeout: float) -> dict:

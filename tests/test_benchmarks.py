@@ -28,18 +28,22 @@ def _run(script: str, *args: str, tmp_path: Path) -> dict:
 
 
 def test_render_throughput_runs(tmp_path):
+    """Both scenes, the peers included (mjx.ray on the peg scene needs the material it lacks)."""
     result = _run(
         "render_throughput.py",
-        *("--worlds", "2", "--sizes", "16", "--frames", "1", "--reps", "1"),
-        *("--opengl-frames", "2"),
+        *("--scenes", "primitives", "peg", "--worlds", "2", "--sizes", "16", "--frames", "1"),
+        *("--reps", "1", "--opengl-frames", "2"),
         tmp_path=tmp_path,
     )
-    (row,) = result["rows"]
-    assert row["error"] is None and row["images_per_s"] > 0
-    assert row["mjx_ray_depth_images_per_s"] > 0
-    assert row["ratio_to_mjx_ray"] > 0
-    assert row["program_memory_bytes"] > 0 and row["mjx_ray_program_memory_bytes"] > 0
-    assert result["visible_geoms"] == 16
+    assert [(r["scene"], r["visible_geoms"]) for r in result["rows"]] == [
+        ("primitives", 16),
+        ("peg", 9),
+    ]
+    for row in result["rows"]:
+        assert row["error"] is None and row["images_per_s"] > 0
+        assert row["mjx_ray_error"] is None and row["mjx_ray_depth_images_per_s"] > 0
+        assert row["ratio_to_mjx_ray"] > 0
+        assert row["program_memory_bytes"] > 0 and row["mjx_ray_program_memory_bytes"] > 0
 
 
 def test_program_memory_counts_arguments_outputs_and_donated_buffers_once():
