@@ -1,7 +1,7 @@
 """PPO training env steps/s on the group task by what the policy sees (issue 4).
 
-  python benchmarks/ppo_throughput.py [--observations latent privileged pixels] [--envs 4096]
-      [--image-size 64] [--iterations 4] [--json PATH]
+  python benchmarks/ppo_throughput.py [--observations latent privileged pixels]
+      [--envs 1024 4096 16384] [--image-size 64] [--iterations 4] [--json PATH]
 
 Each observation kind runs brax's PPO (`mvt_jax.policy.ppo.train`, the trainer train.py uses) for
 two epochs of `iterations` training iterations. brax times each epoch (`training/sps`): the first
@@ -9,7 +9,10 @@ includes the compile of the training step, the second does not, so the second is
 the difference of the two epoch times is the compile. The latent encoder is a freshly initialised
 VAE of the `gpu` preset (group_env_throughput.latent_env; the same compute as a trained one).
 Every kind renders the 64x64 image in the env step (the group env always does); `privileged`
-then ignores it.
+then ignores it. `--envs` sweeps the number of environments (rows carry it as `worlds` for the
+scaling plot); each iteration steps every env `--unroll` steps per minibatch, the minibatch
+`--batch-size` (default: envs / minibatches, so one iteration is one unroll of every env in each
+minibatch, whatever the number of envs).
 """
 
 from __future__ import annotations
@@ -37,11 +40,15 @@ def policy_env(kind: str, image_size: int) -> PolicyObservation:
     return PolicyObservation(env, kind, action_scale=scale)
 
 
-def measure(kind: str, args) -> dict:
+def batch_size(envs: int, args) -> int:
+    return args.batch_size or envs // args.minibatches
+
+
+def measure(kind: str, envs: int, args) -> dict:
     cfg = ppo.PPOConfig(
         observation=kind,
-        num_envs=args.envs,
-        batch_size=args.batch_size,
+        num_envs=envs,
+        batch_size=batch_size(envs, args),
         num_minibatches=args.minibatches,
         unroll_length=args.unroll,
         num_evals=3,  # the initial evaluation, then two timed epochs
@@ -64,7 +71,9 @@ def measure(kind: str, args) -> dict:
     second_s = epoch_steps / second["training/sps"]
     return {
         "observation": kind,
-        "envs": args.envs,
+        "worlds": envs,
+        "envs": envs,
+        "batch_size": cfg.batch_size,
         "env_steps_per_epoch": epoch_steps,
         "train_env_steps_per_s": second["training/sps"],
         "epoch_s": second_s,
@@ -74,30 +83,35 @@ def measure(kind: str, args) -> dict:
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--observations", nargs="+", default=["latent", "privileged", "pixels"])
-    parser.add_argument("--envs", type=int, default=4096)
+    parser.add_argument("--envs", type=int, nargs="+", default=[4096])
     parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--batch-size", type=int, default=1024)
+    parser.add_argument("--batch-size", type=int, help="default: envs / minibatches")
     parser.add_argument("--minibatches", type=int, default=4)
     parser.add_argument("--unroll", type=int, default=10)
     parser.add_argument("--iterations", type=int, default=4, help="training iterations per epoch")
     parser.add_argument("--eval-envs", type=int, default=128)
     parser.add_argument("--episode-length", type=int, default=200)
     parser.add_argument("--json", type=Path, default=None)
-    args = parser.parse_args()
-    if (args.batch_size * args.minibatches) % args.envs:
-        parser.error("--batch-size * --minibatches must be a multiple of --envs")
+    args = parser.parse_args(argv)
+    for envs in args.envs:  # before anything is compiled
+        if envs < args.minibatches or (batch_size(envs, args) * args.minibatches) % envs:
+            parser.error(
+                f"--batch-size * --minibatches must be a multiple of --envs ({envs}), and "
+                f"--envs at least --minibatches ({args.minibatches})"
+            )
     head = timing.header("ppo_throughput", image_size=args.image_size)
     results = timing.Results(args.json, head)
-    for kind in args.observations:
-        row = results.add(measure(kind, args))
-        print(
-            f"{kind:>10}: {row['train_env_steps_per_s']:,.0f} env steps/s at {args.envs} envs "
-            f"(epoch {row['epoch_s']:.2f} s; compile ~{row['compile_s']:.1f} s)",
-            flush=True,
-        )
+    for envs in args.envs:
+        for kind in args.observations:
+            row = results.add(measure(kind, envs, args))
+            print(
+                f"{kind:>10}: {row['train_env_steps_per_s']:,.0f} env steps/s at {envs} envs "
+                f"(epoch {row['epoch_s']:.2f} s; compile ~{row['compile_s']:.1f} s)",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

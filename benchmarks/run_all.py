@@ -67,7 +67,7 @@ PROFILES = {
         "peg_heuristic_success.py": "--shapes square triangle hexagon round semicircle",
         "peg_pretrain_throughput.py": "--sizes 64 128 --batch 64 --steps 20 --torch-compile",
         "device_scaling.py": "",  # 1, 2, 4 ... every visible GPU
-        "ppo_throughput.py": "--envs 4096",
+        "ppo_throughput.py": "--envs 1024 4096 16384",
         # Both tasks' gpu presets from an empty compilation cache (the goals' case): ~15 min; the
         # warm runs as well would pass run_all's 30 min per script.
         "preset_wall_time.py": "--tasks group peg --preset gpu --no-warm",
@@ -79,7 +79,7 @@ PROFILES = {
 PROGRAM_MEMORY = "program_memory_bytes"
 
 # Row fields that tell one curve of a sweep from another (Playground peer rows carry their env).
-GROUP_KEYS = ("scene", "size", "shape", "images", "encoder", "playground")
+GROUP_KEYS = ("scene", "size", "shape", "observation", "images", "encoder", "playground")
 
 
 def run_script(script: str, args: str, out: Path, timeout: float) -> dict:

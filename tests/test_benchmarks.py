@@ -160,6 +160,44 @@ def test_ppo_throughput_trains_on_the_latent_and_on_pixels(tmp_path):
         assert row["envs"] == 4 and row["train_env_steps_per_s"] > 0 and row["compile_s"] > 0
 
 
+def test_ppo_throughput_sweeps_envs_with_a_minibatch_of_every_env(tmp_path, monkeypatch):
+    """The sweep's plumbing (the trainer itself runs in the test above): every env count with
+    every observation kind, in order, each a row that carries it as the plot's `worlds`."""
+    sys.path.insert(0, str(BENCHMARKS))
+    import ppo_throughput
+
+    calls = []
+
+    def measure(kind, envs, args):
+        calls.append((kind, envs, ppo_throughput.batch_size(envs, args)))
+        return {
+            "observation": kind,
+            "worlds": envs,
+            "train_env_steps_per_s": 1.0,
+            "epoch_s": 1.0,
+            "compile_s": 0.0,
+        }
+
+    monkeypatch.setattr(ppo_throughput, "measure", measure)
+    out = tmp_path / "sweep.json"
+    argv = ["--observations", "latent", "pixels", "--envs", "1024", "4096", "--json", str(out)]
+    ppo_throughput.main(argv)
+    assert calls == [
+        ("latent", 1024, 256),
+        ("pixels", 1024, 256),
+        ("latent", 4096, 1024),  # the batch the single-size script always used at 4,096
+        ("pixels", 4096, 1024),
+    ]
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["worlds"], r["observation"]) for r in rows] == [c[1::-1] for c in calls]
+
+
+def test_ppo_throughput_refuses_envs_its_minibatches_cannot_split():
+    cmd = [sys.executable, str(BENCHMARKS / "ppo_throughput.py"), "--envs", "4096", "6"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "multiple of --envs (6)" in done.stderr
+
+
 def test_peg_env_throughput_runs(tmp_path):
     result = _run(
         "peg_env_throughput.py",
