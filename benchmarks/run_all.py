@@ -280,7 +280,8 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
         program_keys = sorted({k for row in rows for k in row if k.endswith(PROGRAM_MEMORY)})
         for label, pts, _ in _series(rows, program_keys):
             worlds, used = zip(*pts, strict=True)
-            axes[1][col].plot(worlds, [b / 2**30 for b in used], "^-", label=label, ms=4)
+            name = label.replace(PROGRAM_MEMORY, "program")
+            axes[1][col].plot(worlds, [b / 2**30 for b in used], "^-", label=name, ms=4)
         if axes[1][col].has_data():
             axes[1][col].legend(fontsize=6, loc="upper left", frameon=False)
         else:
