@@ -25,7 +25,14 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
-from timing import Results, compile_timed, header, peak_memory_bytes, timed
+from timing import (
+    Results,
+    compile_timed,
+    header,
+    peak_memory_bytes,
+    program_memory_bytes,
+    timed,
+)
 
 from envs.group_orientation import GroupConfig, GroupOrientation
 from mvt_jax import group_study, pipeline
@@ -33,8 +40,8 @@ from mvt_jax.policy.observation import PolicyObservation, vae_encoder
 
 
 def scan_rate(step, observe, state, worlds: int, max_speed: float, steps: int, reps: int):
-    """(compile s, run s) of `steps` calls of step(state, commands [worlds, 1]) in one jitted
-    lax.scan, observe(state) -> scalar summed each step."""
+    """(compile s, run s, program memory bytes) of `steps` calls of step(state, commands
+    [worlds, 1]) in one jitted lax.scan, observe(state) -> scalar summed each step."""
 
     def rollout(state, key):
         def body(carry, key):
@@ -47,7 +54,8 @@ def scan_rate(step, observe, state, worlds: int, max_speed: float, steps: int, r
         return jax.lax.scan(body, carry, jax.random.split(key, steps))[0]
 
     compiled, compile_s = compile_timed(rollout, state, jax.random.PRNGKey(1))
-    return compile_s, timed(compiled, state, jax.random.PRNGKey(1), reps=reps)
+    memory = program_memory_bytes(compiled)
+    return compile_s, timed(compiled, state, jax.random.PRNGKey(1), reps=reps), memory
 
 
 def latent_env(env: GroupOrientation, action_scale: float = 1.0, seed: int = 0):
@@ -69,11 +77,11 @@ def measure(env: GroupOrientation, worlds: int, steps: int, reps: int, encoder: 
     def physics(data, action):
         return mjx.step(env.mjx_model, data.replace(ctrl=action / cfg.control_dt))
 
-    physics_compile_s, physics_s = scan_rate(
+    physics_compile_s, physics_s, physics_memory = scan_rate(
         jax.vmap(physics), lambda d: jnp.sum(d.qpos), state.pipeline_state.data, **rate
     )
     # Every step's image is summed, as a policy would read it, so no frame can be skipped.
-    compile_s, run_s = scan_rate(
+    compile_s, run_s, memory = scan_rate(
         jax.vmap(env.step), lambda s: jnp.sum(s.obs["pixels/rgb"]), state, **rate
     )
     row = {
@@ -84,15 +92,20 @@ def measure(env: GroupOrientation, worlds: int, steps: int, reps: int, encoder: 
         "compile_s": compile_s,
         "run_s": run_s,
         "env_steps_per_s": worlds * steps / run_s,
+        # each scan's own memory: the rendered env's state carries every world's image
+        "physics_program_memory_bytes": physics_memory,
+        "program_memory_bytes": memory,
     }
     if encoder:
         wrapped = latent_env(env)
         latent_state = jax.jit(jax.vmap(wrapped.reset))(keys)
-        latent_compile_s, latent_s = scan_rate(
+        latent_compile_s, latent_s, latent_memory = scan_rate(
             jax.vmap(wrapped.step), lambda s: jnp.sum(s.obs["state"]), latent_state, **rate
         )
         row.update(
-            latent_compile_s=latent_compile_s, latent_env_steps_per_s=worlds * steps / latent_s
+            latent_compile_s=latent_compile_s,
+            latent_env_steps_per_s=worlds * steps / latent_s,
+            latent_program_memory_bytes=latent_memory,
         )
 
     # The renderer alone, amortised over the same number of frames: each frame turns every robot
