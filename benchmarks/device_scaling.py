@@ -70,7 +70,6 @@ def measure(work: str, args: argparse.Namespace) -> dict:
 
     envs = args.ppo_envs * devices
     ppo_args = argparse.Namespace(
-        envs=envs,
         batch_size=args.ppo_batch * devices,
         minibatches=args.ppo_minibatches,
         unroll=args.ppo_unroll,
@@ -79,7 +78,8 @@ def measure(work: str, args: argparse.Namespace) -> dict:
         episode_length=args.ppo_episode_length,
         image_size=args.image_size,
     )
-    result = ppo_throughput.measure("latent", ppo_args)
+    result = ppo_throughput.measure("latent", envs, ppo_args)
+    result.pop("worlds")  # envs grow with the devices here: not a sweep over worlds to plot
     return {"devices": devices, "rate": result["train_env_steps_per_s"], **result}
 
 

@@ -432,6 +432,24 @@ def test_device_scaling_measures_each_device_count_in_its_own_process(tmp_path):
     assert all(np.isfinite(r["loss"]) for r in rows)
 
 
+def test_device_scaling_runs_ppo_through_the_ppo_benchmarks_measure(tmp_path):
+    """The PPO half (ppo_throughput.measure in the child) on one device: its row is brax's
+    second epoch, and carries no `worlds`, so the scaling plot does not draw weak scaling as a
+    sweep over worlds."""
+    result = _run(
+        "device_scaling.py",
+        *("--devices", "1", "--work", "ppo", "--ppo-envs", "2", "--ppo-batch", "2"),
+        *("--ppo-minibatches", "1", "--ppo-unroll", "2", "--ppo-iterations", "1"),
+        *("--ppo-eval-envs", "2", "--ppo-episode-length", "10", "--image-size", "32"),
+        tmp_path=tmp_path,
+    )
+    (row,) = result["rows"]
+    assert "error" not in row, row
+    assert (row["work"], row["devices"], row["envs"], row["observation"]) == ("ppo", 1, 2, "latent")
+    assert row["rate"] == row["train_env_steps_per_s"] > 0 and row["speedup"] == 1.0
+    assert "worlds" not in row
+
+
 def test_peg_heuristic_success_scores_aim_angles_as_policies_of_one_program(tmp_path):
     """Two aim angles are two policies on the same worlds: with no aim error they are the same
     heuristic, so their rates must be equal."""
