@@ -82,6 +82,12 @@ PROGRAM_MEMORY = "program_memory_bytes"
 GROUP_KEYS = ("scene", "size", "shape", "observation", "images", "encoder", "playground")
 
 
+def script_command(script: str, args: str) -> str:
+    """The command a user reruns: `python benchmarks/NAME ARGS` (an absolute path as given)."""
+    path = HERE / script
+    return f"python {f'benchmarks/{script}' if path.parent == HERE else path} {args}"
+
+
 def run_script(script: str, args: str, out: Path, timeout: float) -> dict:
     """Runs one script; returns its JSON (plus the command), or a failure record that keeps the
     rows it measured before failing or running out of time (the scripts write --json per row)."""
@@ -89,8 +95,7 @@ def run_script(script: str, args: str, out: Path, timeout: float) -> dict:
     json_path.unlink(missing_ok=True)  # a stale file from an earlier run is not this run's rows
     path = HERE / script  # a name in benchmarks/ (an absolute path stays as it is)
     cmd = [sys.executable, str(path), *shlex.split(args), "--json", str(json_path)]
-    shown = f"benchmarks/{script}" if path.parent == HERE else str(path)
-    command = f"python {shown} {args}"
+    command = script_command(script, args)
     print(f"[run_all] {command}", flush=True)
     failed = None
     try:
@@ -122,18 +127,15 @@ def run_scripts(scripts: dict, out: Path, timeout: float, budget: float | None) 
     start = time.monotonic()
     results = []
     for script, args in scripts.items():
-        left = timeout if budget is None else min(timeout, budget - (time.monotonic() - start))
-        if left < MIN_SCRIPT_SECONDS:
-            command = f"python benchmarks/{script} {args}"
-            print(f"[run_all] not run (budget spent): {command}", flush=True)
-            results.append(
-                dict(
-                    benchmark=Path(script).stem,
-                    command=command,
-                    failed=f"not run: {left:.0f} s of the {budget:g} s budget left",
-                )
-            )
-            continue
+        left = timeout
+        if budget is not None:
+            left = min(timeout, budget - (time.monotonic() - start))
+            if left < MIN_SCRIPT_SECONDS:
+                command = script_command(script, args)
+                print(f"[run_all] not run (budget spent): {command}", flush=True)
+                failed = f"not run: {left:.0f} s of the {budget:g} s budget left"
+                results.append(dict(benchmark=Path(script).stem, command=command, failed=failed))
+                continue
         results.append(run_script(script, args, out, round(left)))
     return results
 
@@ -238,7 +240,7 @@ def load_results(paths: list[Path]) -> list[dict]:
 
 
 def scaling_figure(results: list[dict], path: Path) -> Path | None:
-    """Log-log throughput and peak memory against worlds, one column per sweeping script. A
+    """Log-log throughput and memory against worlds, one column per sweeping script. A
     script's header may name the columns to draw (`plot`), else every `*_per_s` column is."""
     sweeps = [r for r in results if any("worlds" in row for row in r.get("rows", []))]
     if not sweeps:

@@ -393,6 +393,10 @@ def test_run_all_budget_cuts_the_running_script_and_reports_the_rest_as_not_run(
     assert "rows" not in second and (out / "fake.json").exists() is False
     section = run_all.markdown_section(second, "jax 0")
     assert "Did not finish: not run" in section
+    assert second["command"] == f"python {fake} --worlds 4"  # as run_script names a script
+    # without --budget a short --timeout is the only bound: the script runs
+    (alone,) = run_all.run_scripts({str(fake): "--worlds 4"}, out, timeout=15, budget=None)
+    assert "failed" not in alone and alone["rows"][0]["worlds"] == 4
 
 
 def test_peg_pretrain_throughput_runs_and_its_peer_is_the_same_network(tmp_path):
