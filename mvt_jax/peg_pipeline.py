@@ -348,6 +348,11 @@ def representation_folder(folder: Path, name: str) -> Path:
 
 
 DATASET_SUMMARY = "dataset.txt"  # summarise_dataset's lines, for runs resumed without the data
+FINISHED = "finished.json"  # written in a representation's folder once it is trained
+
+
+def representation_trained(folder: Path, name: str) -> bool:
+    return (representation_folder(folder, name) / FINISHED).exists()
 
 
 def saved_dataset_summary(folder: Path, cfg: PegTrainConfig) -> str | None:
@@ -355,9 +360,7 @@ def saved_dataset_summary(folder: Path, cfg: PegTrainConfig) -> str | None:
     trained, the summary saved), else None. The shards are then neither read back (23-28 s
     per resumed process at the `gpu` preset on an H100) nor needed on disk."""
     path = folder / DATASET_SUMMARY
-    trained = all(
-        (representation_folder(folder, r) / "finished.json").exists() for r in cfg.representations
-    )
+    trained = all(representation_trained(folder, r) for r in cfg.representations)
     return path.read_text() if trained and path.exists() else None
 
 
@@ -367,7 +370,7 @@ def stage_pretrain(folder: Path, cfg: PegTrainConfig, data: dict | None) -> dict
     done = {}
     for name in cfg.representations:
         out = representation_folder(folder, name)
-        finished = out / "finished.json"
+        finished = out / FINISHED
         if finished.exists():
             print(f"[pretrain] reusing {out}")
         else:
@@ -594,7 +597,7 @@ def load_run(folder: Path) -> tuple[PegTrainConfig, dict[str, Path], dict[str, P
     representations = {
         r: representation_folder(folder, r)
         for r in cfg.representations
-        if (representation_folder(folder, r) / "finished.json").exists()
+        if representation_trained(folder, r)
     }
     policies = {
         name: ppo.policy_folder(folder / "ppo" / name)
@@ -619,7 +622,7 @@ def representation_rows(representations: dict[str, Path]) -> list[dict]:
     rows = []
     for name, path in representations.items():
         meta = json.loads((path / "model.json").read_text())
-        finished = json.loads((path / "finished.json").read_text())
+        finished = json.loads((path / FINISHED).read_text())
         row = {"representation": name, "best_epoch": meta["epoch"]}
         row.update({k: meta.get(f"val/{k}") for k in keys})
         row.update({k: v for k, v in meta.items() if k.startswith(rep.PROBE)})
