@@ -8,7 +8,9 @@ For each number of worlds, one jitted program runs `--steps` steps (random comma
 lax.scan over vmapped worlds, for three things: MuJoCo's physics alone (`mjx.step`), the env step
 (physics, conversation, rendering: what data collection steps) and the env as latent PPO steps it
 (the env step, then the frozen encoder of the `gpu` preset's VAE on the image; fresh parameters,
-the same compute as trained ones; `--no-encoder` skips it). What each step produces is summed
+the same compute as trained ones; `--no-encoder` skips it). The env step is timed a second way,
+each image summed but not carried in the scan's state (`uncarried_*`), to show what holding every
+world's image in the loop's state costs at large worlds. What each step produces is summed
 inside the scan, so nothing can be skipped. Compile time (lower + compile) and run time are
 reported apart; the run time is the median of `--reps` calls, each ended by block_until_ready.
 The renderer alone (vmapped over the same worlds) is timed the same way (a scan of `--steps`
@@ -84,6 +86,20 @@ def measure(env: GroupOrientation, worlds: int, steps: int, reps: int, encoder: 
     compile_s, run_s, memory = scan_rate(
         jax.vmap(env.step), lambda s: jnp.sum(s.obs["pixels/rgb"]), state, **rate
     )
+
+    # The same step with every image summed but not carried in the scan's state: a test of why
+    # the rendered scan slows at 65,536 worlds (sessions 43, 49), since its state holds the images.
+    def uncarried_step(state, action):
+        state = jax.vmap(env.step)(state, action)
+        rgb = state.obs["pixels/rgb"]
+        return state.replace(obs={"rgb_sum": jnp.sum(rgb.reshape(worlds, -1), axis=1)})
+
+    uncarried_compile_s, uncarried_s, uncarried_memory = scan_rate(
+        uncarried_step,
+        lambda s: jnp.sum(s.obs["rgb_sum"]),
+        state.replace(obs={"rgb_sum": jnp.zeros(worlds)}),
+        **rate,
+    )
     row = {
         "worlds": worlds,
         "steps": steps,
@@ -95,6 +111,9 @@ def measure(env: GroupOrientation, worlds: int, steps: int, reps: int, encoder: 
         # each scan's own memory: the rendered env's state carries every world's image
         "physics_program_memory_bytes": physics_memory,
         "program_memory_bytes": memory,
+        "uncarried_compile_s": uncarried_compile_s,
+        "uncarried_env_steps_per_s": worlds * steps / uncarried_s,
+        "uncarried_program_memory_bytes": uncarried_memory,
     }
     if encoder:
         wrapped = latent_env(env)
@@ -158,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
             f" | env {row['env_steps_per_s']:>12,.0f} env steps/s "
             f"(run {row['run_s'] * 1e3:.1f} ms / {args.steps} steps, "
             f"compile {row['compile_s']:.1f} s)"
+            f" | images not carried {row['uncarried_env_steps_per_s']:>12,.0f}"
             + (f" | + encoder {latent:>12,.0f}" if latent else "")
             + f" | render alone {row['render_images_per_s']:>12,.0f} images/s",
             flush=True,

@@ -127,13 +127,16 @@ def test_group_env_throughput_runs_physics_env_and_encoder(tmp_path):
         tmp_path=tmp_path,
     )
     (row,) = result["rows"]
-    for key in ("physics_steps", "env_steps", "latent_env_steps", "render_images"):
+    for key in ("physics_steps", "env_steps", "uncarried_env_steps", "latent_env_steps"):
         assert row[f"{key}_per_s"] > 0, key
     assert row["compile_s"] > 0 and row["latent_compile_s"] > 0
     # the rendered env's scan takes every world's 32x32 RGB image in its state; physics does not
     assert row["program_memory_bytes"] >= 2 * 32 * 32 * 3
     assert row["program_memory_bytes"] > row["physics_program_memory_bytes"] > 0
     assert row["latent_program_memory_bytes"] > 0
+    # the same step with its images summed, not carried: the images leave its arguments and outputs
+    assert 0 < row["uncarried_program_memory_bytes"] < row["program_memory_bytes"]
+    assert row["render_images_per_s"] > 0
 
 
 def test_group_compile_probe_times_each_piece(tmp_path):
