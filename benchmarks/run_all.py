@@ -287,10 +287,11 @@ def scaling_figure(results: list[dict], path: Path) -> Path | None:
         if axes[1][col].has_data():
             axes[1][col].legend(fontsize=6, loc="upper left", frameon=False)
         else:
+            on_cpu = str(result.get("device", "")).startswith("cpu")
             axes[1][col].text(
                 0.5,
                 0.5,
-                "memory not reported\n(CPU backend)",
+                "memory not reported\n" + ("(CPU backend)" if on_cpu else "(not by this script)"),
                 ha="center",
                 va="center",
                 transform=axes[1][col].transAxes,
