@@ -9,6 +9,8 @@ Examples:
   python train.py --config.env.num_people=6 --config.data.num_runs=200
   python train.py --stop-after collect              # then, sharing one run folder:
   python train.py --models vae1,cnn & python train.py --models vae2 & ...; python train.py
+
+The tasks are those of mvt_jax.tasks.TASKS (`--config.task=NAME`; group by default).
 """
 
 from __future__ import annotations
@@ -19,23 +21,21 @@ import time
 
 STARTED = time.perf_counter()  # before the imports: jax, brax and mujoco take seconds to load
 
-from mvt_jax import cli, pipeline  # noqa: E402
+from mvt_jax import cli, runner  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = cli.parse(
-        argv, description=__doc__, presets=list(pipeline.PRESETS), add_arguments=_add_arguments
-    )
-    models = tuple(m for m in args.rest.models.split(",") if m) if args.rest.models else None
+    args = cli.parse(argv, description=__doc__, add_arguments=_add_arguments)
+    only = tuple(m for m in args.rest.models.split(",") if m) if args.rest.models else None
     try:
-        cfg = pipeline.make_config(args.preset, args.overrides)
-        pipeline.check_models(cfg, models)
-        folder = pipeline.open_run(cfg)
+        cfg = runner.make_config(args.preset, args.overrides)
+        runner.check_only(cfg, only)
+        folder = runner.open_run(cfg)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     try:
-        pipeline.train(cfg, folder, stop_after=args.rest.stop_after, models=models)
+        runner.train(cfg, folder, stop_after=args.rest.stop_after, only=only)
     except KeyboardInterrupt:
         given = sys.argv[1:] if argv is None else list(argv)
         again = given if cfg.run_dir else [*given, f"--config.run_dir={folder}"]
@@ -52,15 +52,16 @@ def main(argv: list[str] | None = None) -> int:
 def _add_arguments(parser) -> None:
     parser.add_argument(
         "--stop-after",
-        choices=pipeline.STAGES,
+        choices=runner.STAGES,
         default="evaluate",
         help="last stage to run (finished stages are reused when the run folder is reopened)",
     )
     parser.add_argument(
         "--models",
         default="",
-        help="comma-separated subset of study.models to train in this process (for parallel "
-        "processes sharing one --config.run_dir); evaluation needs every model's checkpoint",
+        help="comma-separated subset of the task's representations (the group study's models, "
+        "the peg task's representations) to train in this process, for parallel processes "
+        "sharing one --config.run_dir; the later stages need every one of them",
     )
 
 

@@ -8,7 +8,7 @@ one-time start-up (on an H200 the first compile of a process took 53-88 s, later
 composited by each raster2d.composite method), one whole env step, and a 100-step lax.scan of env
 steps (what collection and the throughput benchmark compile). Run it with different XLA_FLAGS to
 compare. Written after the whole-scan compile exceeded 150 s on an H100 (7 s on a 2-core CPU;
-RESULTS.md, session 4); the render was the slow piece (59 s, session 5).
+RESULTS.md, 2026-12-14); the render was the slow piece (59 s, RESULTS.md, 2026-12-14).
 """
 
 from __future__ import annotations

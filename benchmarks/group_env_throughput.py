@@ -89,7 +89,7 @@ def measure(env: GroupOrientation, worlds: int, steps: int, reps: int, encoder: 
 
     # The same step with every image summed but not carried in the scan's state: a test of why
     # the rendered scan slows at 65,536 worlds, since its state holds the images. On an H200
-    # (RESULTS.md, session 50) it recovers only 0.92M -> 1.23M of the encoder variant's 2.69M.
+    # (RESULTS.md, 2026-12-24) it recovers only 0.92M -> 1.23M of the encoder variant's 2.69M.
     def uncarried_step(state, action):
         state = jax.vmap(env.step)(state, action)
         rgb = state.obs["pixels/rgb"]

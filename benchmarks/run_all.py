@@ -12,7 +12,7 @@ row (compile and run times as the script reports them, apart). Finally `scaling.
 throughput (every `*_per_s` column) and accelerator memory (the process's peak so far, and each
 program's own where a script reports it) against the number of worlds, log-log, one panel per
 script that sweeps worlds. `--plot` draws it from JSON files measured before (benchmarks/measured/
-keeps the GPU ones), so a sweep the device time of one session cannot hold is drawn whole from
+keeps the GPU ones), so a sweep too long for one machine's time limit is drawn whole from
 several calls. `--budget` bounds the whole run (a lent machine's call limit): each script gets what
 is left of it, and one that no time is left for is reported as not run, so the sections and rows of
 those that ran still land.

@@ -64,8 +64,8 @@ class GroupConfig:
     image_size: int = 64
     # How the view's layers are composited (raster2d.COMPOSITE_METHODS): the same image from
     # differently shaped programs. "unrolled" renders 1,024 views in 0.8-1.0 ms on an H200
-    # against 1.55 ms for "scan", and compiles in 3.7 s against 0.5 s (the session-5 renderer
-    # took ~59 s); on a CPU it is also the faster (benchmarks/group_compile_probe.py, RESULTS.md).
+    # against 1.55 ms for "scan", and compiles in 3.7 s against 0.5 s (the renderer before
+    # layers took ~59 s); on a CPU it is also the faster (group_compile_probe.py, RESULTS.md).
     render_composite: str = "unrolled"
     conversation: conv.ConversationConfig = dataclasses.field(
         default_factory=conv.ConversationConfig

@@ -65,7 +65,7 @@ def render_group(
     The view is 7 + 2N layers, back to front. Shapes of one kind are evaluated together along a
     layer axis (all discs at once, all wave arcs at once), so the per-pixel code exists once per
     kind however many people there are: a chain of per-layer code fused into one kernel compiled
-    for about a minute on an H100 (RESULTS.md, session 5).
+    for about a minute on an H100 (RESULTS.md, 2026-12-14).
     """
     p = raster2d.pixel_centers(size, half_extent)
     px = raster2d.pixel_size(size, half_extent)

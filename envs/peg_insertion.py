@@ -6,9 +6,9 @@ along the sides of the peg's cross-section at a chosen clearance. A force/torque
 jointless body welded between wrist and peg; a fixed camera watches peg and hole and the ray-cast
 renderer (mvt_jax/render) draws its RGB-D images inside the jitted step.
 
-Physics (settings from the probe in REFERENCE.md section E, where MJX and C MuJoCo agreed on the
-outcome of the same scripted insertion): 2 ms steps, implicitfast, Newton, pyramidal cone,
-condim 3, friction 0.3, no margins; armature on the wrist joints and gravity compensation on the
+Physics (settings under which MJX and C MuJoCo agreed on the outcome of the same scripted
+insertion at 2 mm clearance): 2 ms steps, implicitfast, Newton, pyramidal cone, condim 3,
+friction 0.3, no margins; armature on the wrist joints and gravity compensation on the
 wrist, sensor and peg bodies; the floor plane in its own contype group so it never pairs with the
 peg; the `max_geom_pairs` custom numeric caps the contacts allocated per geom pair (the 16-gon's
 68 candidate contacts would otherwise dominate the cost). Solver iterations are a config field.
@@ -200,7 +200,8 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> str:
 class CartesianWrist:
     """The end effector's controller: four joints (slides x, y, z and a yaw hinge) under PD
     position actuators, so a Cartesian target is directly the actuator command and the
-    compliance of contact is the PD gains' (REFERENCE.md section E).
+    compliance of contact is the PD gains' (in place of Lee et al. 2019's operational-space
+    impedance controller).
 
     The env talks to its controller only through this interface: the joints and actuators it adds
     to the MJCF, `reset_qpos` for a start pose, `command` for a target (x, y, z, yaw) and

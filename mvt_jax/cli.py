@@ -33,8 +33,8 @@ class Args:
 def parse(
     argv: list[str] | None,
     description: str,
-    presets: list[str],
-    default_preset: str = "quick",
+    presets: list[str] | None = None,
+    default_preset: str | None = None,
     add_arguments=None,
 ) -> Args:
     """Parses --preset and any number of --config.a.b=value (or --config.a.b value) overrides,
@@ -45,6 +45,8 @@ def parse(
     parser = argparse.ArgumentParser(
         description=description, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    # Without `presets` the task checks the name (each task has its own presets; default: its
+    # default preset).
     parser.add_argument("--preset", default=default_preset, choices=presets)
     if add_arguments:
         add_arguments(parser)

@@ -1,6 +1,7 @@
-"""Closed-loop evaluation: batched rollouts scored by cumulative reward, as Ma's report scores
-its policies (cumulative reward over 1,000 steps, 5 runs, the median reported), with the perfect
-policy measured in the same call as the reference."""
+"""Closed-loop evaluation for every task: every policy rolled out on the same batched worlds in
+one compiled program, recording what the task scores (reward, success) at every step; and the
+cumulative-reward tables of Ma's report (cumulative reward over 1,000 steps, 5 runs, the median
+reported, beside a reference policy measured in the same call)."""
 
 from __future__ import annotations
 
@@ -13,11 +14,13 @@ import numpy as np
 from brax.envs.base import Env
 from tqdm import tqdm
 
-from envs.group_orientation import HEADING_ERROR, GroupConfig, expert_action, random_action
 from mvt_jax.config import require
 
 # A policy maps (observation dict of one world, rng) -> action [action_size].
 Policy = Callable[[Mapping[str, jax.Array], jax.Array], jax.Array]
+# An action function on one world's whole State (scripted experts read more than obs):
+# (State, rng) -> action; what every policy is scored as.
+StateAct = Callable[[object, jax.Array], jax.Array]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,19 +32,6 @@ class EvalConfig:
         require(self.runs >= 1, f"eval.runs must be >= 1, got {self.runs}")
         require(self.steps >= 1, f"eval.steps must be >= 1, got {self.steps}")
 
-
-def perfect_policy(cfg: GroupConfig) -> Policy:
-    """The report's perfect policy: the true wrapped angle to the speaker (0 within 10 deg)."""
-    return lambda obs, rng: expert_action(obs["privileged_state"][HEADING_ERROR], cfg)[None]
-
-
-def uniform_random_policy(cfg: GroupConfig) -> Policy:
-    """Commands drawn uniformly in +-max_angular_speed, ignoring the observation."""
-    return lambda obs, rng: random_action(rng, cfg)
-
-
-# An action function on one world's whole State (scripted experts read more than obs).
-StateAct = Callable[[object, jax.Array], jax.Array]
 
 CPU_CHUNK = 64  # runs per call of policy_rollouts' program on a CPU (see there)
 
@@ -107,16 +97,9 @@ def policy_rollouts(
     return np.concatenate(done, axis=1)[:, :runs]
 
 
-def _on_observation(policy: Policy) -> StateAct:
-    return lambda state, key: policy(state.obs, key)
-
-
-def cumulative_rewards(
-    env: Env, policy: Policy, rng: jax.Array, runs: int, steps: int
-) -> np.ndarray:
+def cumulative_rewards(env: Env, act: StateAct, rng: jax.Array, runs: int, steps: int) -> np.ndarray:
     """Cumulative reward of each of `runs` independent runs of `steps` steps -> [runs]."""
-    rewards = policy_rollouts(env, [_on_observation(policy)], rng, runs, steps, _reward)
-    return rewards[0].sum(-1)
+    return policy_rollouts(env, [act], rng, runs, steps, _reward)[0].sum(-1)
 
 
 def _reward(state) -> jax.Array:
@@ -146,20 +129,21 @@ def rollout_frames(env: Env, act: Callable, rng: jax.Array, steps: int) -> np.nd
 
 
 def step_rewards(
-    env: Env, policies: Mapping[str, Policy], cfg: EvalConfig, seed: int
+    env: Env, acts: Mapping[str, StateAct], cfg: EvalConfig, seed: int
 ) -> dict[str, np.ndarray]:
     """Reward [runs, steps] of each policy at every step, all on the same worlds and
     conversations (same reset keys), in one compiled program (policy_rollouts)."""
-    acts = [_on_observation(p) for p in policies.values()]
-    rewards = policy_rollouts(env, acts, jax.random.PRNGKey(seed), cfg.runs, cfg.steps, _reward)
-    return dict(zip(policies, rewards, strict=True))
+    rewards = policy_rollouts(
+        env, list(acts.values()), jax.random.PRNGKey(seed), cfg.runs, cfg.steps, _reward
+    )
+    return dict(zip(acts, rewards, strict=True))
 
 
 def score_policies(
-    env: Env, policies: Mapping[str, Policy], cfg: EvalConfig, seed: int
+    env: Env, acts: Mapping[str, StateAct], cfg: EvalConfig, seed: int
 ) -> dict[str, np.ndarray]:
     """Cumulative rewards [runs] of each policy (step_rewards summed over each run)."""
-    return {name: r.sum(-1) for name, r in step_rewards(env, policies, cfg, seed).items()}
+    return {name: r.sum(-1) for name, r in step_rewards(env, acts, cfg, seed).items()}
 
 
 def mean_cumulative_reward(rewards: np.ndarray) -> list[float]:

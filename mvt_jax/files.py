@@ -81,3 +81,24 @@ def keep_jsonl(path: str | Path, keep: Callable[[Any], bool]) -> tuple[list[Any]
     if len(kept) < len(lines):
         write_text(path, "".join(json.dumps(record) + "\n" for record in kept))
     return kept, len(lines) - len(kept)
+
+
+# The one marker of finished work, for every stage and every unit of every task: a folder whose
+# work is done holds this file, written atomically and after everything it marks, so a run killed
+# at any moment never counts half-saved work as finished.
+FINISHED = "finished.json"
+
+
+def mark_finished(folder: str | Path, record: dict | None = None) -> None:
+    """Marks `folder`'s work finished (call it last); `record` is kept in the marker."""
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    write_json(Path(folder) / FINISHED, record or {})
+
+
+def is_finished(folder: str | Path) -> bool:
+    return (Path(folder) / FINISHED).exists()
+
+
+def finished_record(folder: str | Path) -> dict:
+    """The record `mark_finished` kept in `folder`."""
+    return json.loads((Path(folder) / FINISHED).read_text())

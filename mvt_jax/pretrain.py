@@ -1,8 +1,10 @@
-"""Supervised training over device arrays: a jitted epoch (lax.scan over shuffled mini-batches),
-batched validation, the best parameters kept, metrics per epoch.
+"""The one supervised trainer: a jitted epoch (lax.scan over shuffled mini-batches), batched
+validation, the best parameters kept, metrics per epoch, mid-training saves, for every model of
+every task (Ma's study and Lee et al.'s representation alike).
 
-A model plugs in through one pure function
-    per_sample_terms(params, images, targets, rng, train) -> {term: [B]}
+A model plugs in through two pure functions:
+    gather(data, index [B]) -> batch           the mini-batch of a dataset pytree (on device)
+    terms(params, batch, rng, train) -> {term: [B] or scalar}
 and a weight per term; the loss is the weighted sum of the terms' batch means plus
 l2 * regulariser(params). Parameters can be frozen by top-level module name
 (optax.multi_transform with zero updates, so frozen parameters stay bit-identical). Trained
@@ -25,8 +27,10 @@ from tqdm import tqdm
 
 from mvt_jax import sharding
 from mvt_jax.epoch_checkpoint import EpochCheckpoint
+from mvt_jax.images import to_float_images
 
-TermsFn = Callable[[Any, jax.Array, jax.Array, jax.Array, bool], dict[str, jax.Array]]
+TermsFn = Callable[[Any, Any, jax.Array, bool], dict[str, jax.Array]]
+GatherFn = Callable[[Any, jax.Array], Any]
 
 
 @struct.dataclass
@@ -44,16 +48,19 @@ class Phase(NamedTuple):
     weights: Mapping[str, float]  # loss term -> weight; terms left out weigh 0
     trainable: tuple[str, ...] | None  # top-level parameter modules that learn; None: all
     epochs: int
-    select_best: str | None  # validation term whose minimum picks the kept params; None: last
+    # validation metric (a key of the validation's output, e.g. "loss/action") whose minimum
+    # picks the kept params; None: the last
+    select_best: str | None
     # term -> epochs over which its weight ramps linearly from 0 (e.g. a KL warm-up, so the
     # encoder carries information before the prior pulls on it); terms left out start at full.
     warmup_epochs: Mapping[str, float] = {}
     l2: float | None = None  # weight of the regulariser in this phase; None: fit's l2
 
 
-def to_float_images(images_u8: jax.Array) -> jax.Array:
-    """uint8 [..., H, W, C] -> float32 in [0, 1] (datasets are stored as uint8)."""
-    return images_u8.astype(jnp.float32) / 255.0
+def image_batch(data, index):
+    """gather for {'images': [N, H, W, C] uint8, 'targets': [N, ...]} datasets: float images
+    in [0, 1] and their targets."""
+    return {"images": to_float_images(data["images"][index]), "targets": data["targets"][index]}
 
 
 def make_optimizer(params, learning_rate: float, trainable: tuple[str, ...] | None):
@@ -81,8 +88,8 @@ def make_loss(
     regulariser,
     warmup_steps: Mapping[str, int] | None = None,
 ):
-    """loss(params, images, targets, rng, step=None) -> (scalar, metrics) for one phase. A term
-    in warmup_steps weighs weight * min(1, step / its steps) (full weight when step is None)."""
+    """loss(params, batch, rng, step=None) -> (scalar, metrics) for one phase. A term in
+    warmup_steps weighs weight * min(1, step / its steps) (full weight when step is None)."""
     warmup_steps = {k: v for k, v in (warmup_steps or {}).items() if v > 0}
 
     def weight(term, step):
@@ -91,8 +98,8 @@ def make_loss(
         ramp = jnp.minimum(1.0, step.astype(jnp.float32) / warmup_steps[term])
         return weights.get(term, 0.0) * ramp
 
-    def loss(params, images, targets, rng, step=None):
-        means = {k: jnp.mean(v) for k, v in terms_fn(params, images, targets, rng, True).items()}
+    def loss(params, batch, rng, step=None):
+        means = {k: jnp.mean(v) for k, v in terms_fn(params, batch, rng, True).items()}
         reg = regulariser(params)
         total = sum(weight(k, step) * v for k, v in means.items()) + l2 * reg
         metrics = {f"loss/{k}": v for k, v in means.items()}
@@ -102,11 +109,15 @@ def make_loss(
     return loss
 
 
+def no_regulariser(params) -> jax.Array:
+    return jnp.zeros(())
+
+
 # XLA's CPU backend runs the backward pass of strided convolutions superlinearly in the batch:
-# the group VAE's gradient at batch 32 costs 3.4x that at 16 on 2 cores (RESULTS.md, session 17).
+# the group VAE's gradient at batch 32 costs 3.4x that at 16 on 2 cores (RESULTS.md, 2026-12-17).
 # So on CPU a batch's gradient is the mean of the gradients of its slices. The best slice shrinks
 # as the images grow: 16 at 32x32 (8 costs 10% more), 8 at 64x64 (9-15% less than 16 for the
-# VAEs, 6% for the CNN; RESULTS.md, session 30).
+# VAEs, 6% for the CNN; RESULTS.md, 2026-12-19).
 CPU_MICRO_BATCH = 16
 CPU_MICRO_BATCH_LARGE = 8  # images of more than 32x32 pixels
 
@@ -131,35 +142,40 @@ def micro_batches(
     return batch_size // micro_batch if micro_batch % devices == 0 else 1
 
 
-def make_step(loss_fn, optimizer, mesh=None, augment=None, micro_batch: int | None = None):
-    """(state, images [N,...] uint8, targets [N], index [B] int32) -> (state, metrics): one
-    optimiser step on the mini-batch gathered by index (the data stay on device). With a `data`
-    mesh (mvt_jax.sharding) the gathered batch is split over its devices. `augment(images,
-    targets, rng) -> (images, targets)` transforms each training batch (mvt_jax.augment).
+def _image_pixels(batch) -> int:
+    """H x W of the batch's first image leaf ([B, H, W, C]); 0 without images."""
+    images = [x for x in jax.tree.leaves(batch) if x.ndim == 4]
+    return images[0].shape[1] * images[0].shape[2] if images else 0
+
+
+def make_step(
+    loss_fn, optimizer, mesh=None, augment=None, micro_batch: int | None = None, gather=image_batch
+):
+    """(state, data, index [B] int32) -> (state, metrics): one optimiser step on the mini-batch
+    `gather(data, index)` (the data stay on device). With a `data` mesh (mvt_jax.sharding) the
+    batch is split over its devices. `augment(batch, rng) -> batch` transforms each training
+    batch (mvt_jax.augment).
 
     The gradient is taken over `micro_batches(B, micro_batch, mesh)` equal slices of the batch,
-    unrolled in the one program, and averaged: the loss is a weighted sum of batch means of
-    per-sample terms (make_loss), so the mean over equal slices is the same loss and gradient;
-    only the slices draw their own noise (the rng folded with the slice number)."""
+    unrolled in the one program, and averaged: for a loss that is a weighted sum of batch means
+    of per-sample terms (make_loss) the mean over equal slices is the same loss and gradient;
+    only the slices draw their own noise (the rng folded with the slice number). A loss of
+    batch-level terms (a contrastive term over the batch) takes micro_batch=0."""
     grad_fn = jax.grad(loss_fn, has_aux=True)
 
-    def step(state: TrainState, images, targets, index):
+    def step(state: TrainState, data, index):
         rng, step_rng = jax.random.split(state.rng)
-        batch_images, batch_targets = to_float_images(images[index]), targets[index]
+        batch = gather(data, index)
         if augment is not None:
             step_rng, aug_rng = jax.random.split(step_rng)
-            batch_images, batch_targets = augment(batch_images, batch_targets, aug_rng)
-        pixels = batch_images.shape[1] * batch_images.shape[2]
-        slices = micro_batches(index.shape[0], micro_batch, mesh, pixels)
+            batch = augment(batch, aug_rng)
+        slices = micro_batches(index.shape[0], micro_batch, mesh, _image_pixels(batch))
         size, parts = index.shape[0] // slices, []
         for i in range(slices):
-            part = (
-                batch_images[i * size : (i + 1) * size],
-                batch_targets[i * size : (i + 1) * size],
-            )
+            part = jax.tree.map(lambda x, i=i: x[i * size : (i + 1) * size], batch)
             part_rng = step_rng if slices == 1 else jax.random.fold_in(step_rng, i)
             parts.append(
-                grad_fn(state.params, *sharding.split_batch(part, mesh), part_rng, state.step)
+                grad_fn(state.params, sharding.split_batch(part, mesh), part_rng, state.step)
             )
         grads, metrics = jax.tree.map(lambda *v: sum(v) / slices, *parts)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
@@ -169,32 +185,23 @@ def make_step(loss_fn, optimizer, mesh=None, augment=None, micro_batch: int | No
     return step
 
 
-def make_epoch(
-    loss_fn,
-    optimizer,
-    scan: bool | None = None,
-    step=None,
-    mesh=None,
-    augment=None,
-    micro_batch: int | None = None,
-):
-    """(state, images, targets, batches [S, B]) -> (state, mean metrics) over S steps.
+def make_epoch(step, scan: bool | None = None):
+    """(state, data, batches [S, B]) -> (state, mean metrics) over S steps of `step`
+    (make_step's).
 
     On accelerators the epoch is one jitted lax.scan (no per-step dispatch). On CPU it is a
     Python loop over one jitted step: XLA's CPU backend runs these convolutions 4x (transposed)
     to 28x (sub-pixel) slower inside a while loop than as a top-level program (RESULTS.md).
-    `scan` forces either; `step` replaces make_step's (tests wrap it to count traces);
-    `micro_batch`: see make_step.
+    `scan` forces either.
     """
-    step = step or make_step(loss_fn, optimizer, mesh, augment, micro_batch)
     if scan is None:
         scan = jax.default_backend() != "cpu"
     if scan:
 
         @jax.jit
-        def scanned(state: TrainState, images, targets, batches):
+        def scanned(state: TrainState, data, batches):
             def body(state, index):
-                return step(state, images, targets, index)
+                return step(state, data, index)
 
             state, metrics = jax.lax.scan(body, state, batches)
             return state, jax.tree.map(jnp.mean, metrics)
@@ -203,26 +210,24 @@ def make_epoch(
 
     jitted = jax.jit(step)
 
-    def looped(state: TrainState, images, targets, batches):
+    def looped(state: TrainState, data, batches):
         records = []
         for index in np.asarray(batches):
-            state, metrics = jitted(state, images, targets, index)
+            state, metrics = jitted(state, data, index)
             records.append(metrics)
         return state, jax.tree.map(lambda *v: jnp.mean(jnp.stack(v)), *records)
 
     return looped
 
 
-def make_validate(terms_fn: TermsFn, scan: bool | None = None):
-    """(params, images, targets, batches [S, B], mask [S, B]) -> mean of each term over the
-    unmasked samples; a jitted scan on accelerators, a loop over a jitted batch on CPU (as
-    make_epoch, for the same reason)."""
+def make_validate(terms_fn: TermsFn, scan: bool | None = None, gather=image_batch):
+    """(params, data, batches [S, B], mask [S, B]) -> {"loss/<term>": mean over the unmasked
+    samples} (a batch-level term counts once per unmasked sample of its batch); a jitted scan on
+    accelerators, a loop over a jitted batch on CPU (as make_epoch, for the same reason)."""
 
-    def batch_totals(params, images, targets, index, weight):
-        terms = terms_fn(
-            params, to_float_images(images[index]), targets[index], jax.random.PRNGKey(0), False
-        )
-        return jax.tree.map(lambda v: jnp.sum(v * weight), terms)
+    def batch_totals(params, data, index, weight):
+        terms = terms_fn(params, gather(data, index), jax.random.PRNGKey(0), False)
+        return jax.tree.map(lambda v: jnp.sum(v * weight) if v.ndim else v * jnp.sum(weight), terms)
 
     def finish(totals, mask):
         return {f"loss/{k}": v / jnp.sum(mask) for k, v in totals.items()}
@@ -232,12 +237,12 @@ def make_validate(terms_fn: TermsFn, scan: bool | None = None):
     if scan:
 
         @jax.jit
-        def scanned(params, images, targets, batches, mask):
+        def scanned(params, data, batches, mask):
             def body(totals, inputs):
-                part = batch_totals(params, images, targets, *inputs)
+                part = batch_totals(params, data, *inputs)
                 return jax.tree.map(jnp.add, totals, part), None
 
-            first = jax.eval_shape(batch_totals, params, images, targets, batches[0], mask[0])
+            first = jax.eval_shape(batch_totals, params, data, batches[0], mask[0])
             zeros = jax.tree.map(lambda _: jnp.zeros(()), first)
             return finish(jax.lax.scan(body, zeros, (batches, mask))[0], mask)
 
@@ -245,8 +250,8 @@ def make_validate(terms_fn: TermsFn, scan: bool | None = None):
 
     jitted = jax.jit(batch_totals)
 
-    def looped(params, images, targets, batches, mask):
-        parts = [jitted(params, images, targets, i, w) for i, w in zip(batches, mask, strict=True)]
+    def looped(params, data, batches, mask):
+        parts = [jitted(params, data, i, w) for i, w in zip(batches, mask, strict=True)]
         return finish(jax.tree.map(lambda *v: sum(v), *parts), jnp.asarray(mask))
 
     return looped
@@ -308,15 +313,18 @@ def fit(
     params,
     terms_fn: TermsFn,
     phases: list[Phase],
-    data: Mapping[str, Any],
+    data: Any,
     train_index: np.ndarray,
     val_index: np.ndarray,
     *,
     learning_rate: float,
     batch_size: int,
-    l2: float,
-    regulariser,
     seed: int,
+    l2: float = 0.0,
+    regulariser=no_regulariser,
+    gather: GatherFn = image_batch,
+    validate: Callable[[Any], dict[str, float]] | None = None,
+    micro_batch: int | None = None,
     log: Callable[[dict], None] = lambda record: None,
     desc: str = "train",
     mesh="auto",
@@ -325,13 +333,16 @@ def fit(
 ):
     """Trains params through the phases in order; returns (params, history).
 
-    data: {'images': [N, H, W, C] uint8 (device), 'targets': [N] (device)}. Each phase starts a
-    fresh optimizer (the report reloads weights between phases) and ends on its best validation
-    parameters when select_best is set. history: one dict of metrics per epoch.
-    mesh: "auto" splits each batch over all local devices (data parallel, sharding.data_mesh);
-    None keeps one device; or a 1-D `data` Mesh. augment: see make_step (training batches only).
-    checkpoint: saves the progress between epochs and, when it holds a save, resumes from it
-    (ending on the params an uninterrupted fit would).
+    data: a pytree of device arrays with the samples on axis 0, read through `gather`
+    (default: image_batch's {'images', 'targets'}). Each phase starts a fresh optimizer (Ma's
+    report reloads weights between phases) and ends on its best validation parameters when
+    select_best is set. Validation: `validate(params) -> {metric: value}` (e.g. quality scores
+    beside the loss) when given, else each term's mean over the held-out samples
+    ("loss/<term>", make_validate). history: one dict of metrics per epoch, "train/..." and
+    "val/...". mesh: "auto" splits each batch over all local devices (data parallel,
+    sharding.data_mesh); None keeps one device; or a 1-D `data` Mesh. augment: see make_step
+    (training batches only). checkpoint: saves the progress between epochs and, when it holds a
+    save, resumes from it (ending on the params an uninterrupted fit would).
     """
     mesh = sharding.resolve(mesh)
     sharding.check_batch(batch_size, mesh)
@@ -340,8 +351,13 @@ def fit(
             f"{len(train_index)} training samples, fewer than one batch of {batch_size}"
         )
     rng = np.random.default_rng(seed)
-    val_batches, val_mask = padded_batches(val_index, batch_size)
-    validate = make_validate(terms_fn)
+    if validate is None:
+        val_batches, val_mask = padded_batches(val_index, batch_size)
+        validate_terms = make_validate(terms_fn, gather=gather)
+
+        def validate(params):
+            return validate_terms(params, data, val_batches, val_mask)
+
     history = []
     key = jax.random.PRNGKey(seed)
     steps_per_epoch = len(train_index) // batch_size
@@ -353,14 +369,10 @@ def fit(
             continue  # finished before the save: its history and params are in the save
         optimizer = make_optimizer(params, learning_rate, phase.trainable)
         warmup = {k: round(v * steps_per_epoch) for k, v in phase.warmup_epochs.items()}
-        epoch_fn = make_epoch(
-            make_loss(
-                terms_fn, phase.weights, l2 if phase.l2 is None else phase.l2, regulariser, warmup
-            ),
-            optimizer,
-            mesh=mesh,
-            augment=augment,
+        loss_fn = make_loss(
+            terms_fn, phase.weights, l2 if phase.l2 is None else phase.l2, regulariser, warmup
         )
+        epoch_fn = make_epoch(make_step(loss_fn, optimizer, mesh, augment, micro_batch, gather))
         # The optimiser's state jitted too: eager, each leaf's zeros compile apart.
         opt_state = jax.jit(optimizer.init)(params)
         state = TrainState(params, opt_state, jnp.zeros((), jnp.int32), phase_key)
@@ -377,12 +389,10 @@ def fit(
         for epoch in bar:
             start = time.perf_counter()
             batches = shuffled_batches(rng, train_index, batch_size)
-            state, train_metrics = epoch_fn(state, data["images"], data["targets"], batches)
-            val_metrics = validate(
-                state.params, data["images"], data["targets"], val_batches, val_mask
-            )
-            train_metrics, val_metrics = jax.device_get((train_metrics, val_metrics))
-            seconds = time.perf_counter() - start
+            state, train_metrics = epoch_fn(state, data, batches)
+            train_metrics = jax.device_get(train_metrics)
+            seconds = time.perf_counter() - start  # training only; validation is not counted
+            val_metrics = jax.device_get(validate(state.params))
             record = {
                 "phase": phase.name,
                 "phase_index": phase_number,
@@ -395,7 +405,7 @@ def fit(
             history.append(record)
             log(record)
             if phase.select_best:
-                value = record[f"val/loss/{phase.select_best}"]
+                value = record[f"val/{phase.select_best}"]
                 if value < best_value:
                     best_value, best_params = value, state.params
             bar.set_postfix_str(f"train {record['train/loss/total']:.4f}")

@@ -29,14 +29,14 @@ def _xla_accepts(flags: str) -> bool:
 
 
 # The suite is compile-bound (MJX and brax programs, each compiled once at tiny batches), so on
-# CPU XLA generates code at LLVM -O0 (a fresh clone's suite: 15 min 40 s instead of 22 min 5 s on 2
-# cores, AMD EPYC, session 33) and with its older, elemental fusion emitters, which compile the
-# peg env's step in 11-12 s instead of 17 s at -O0 (session 36: the suite 16 min 25 s -> 11 min
-# 31 s). A conv net's training step runs ~10x slower at -O0, so the tests keep their training
-# loops short. Numbers may differ from the defaults' in the last bits. Put either flag in
-# XLA_FLAGS yourself to choose otherwise. Newer XLA drops the emitter flag, and XLA aborts the
-# process on a flag it does not know, so it is tried in a subprocess first (~2 s; once, when XLA
-# takes it: the pytest-xdist workers then inherit it in XLA_FLAGS).
+# CPU XLA generates code at LLVM -O0 (a fresh clone's suite: 15 min 40 s instead of 22 min 5 s
+# on a 2-core CPU, RESULTS.md, 2026-12-20) and with its older, elemental fusion emitters, which
+# compile the peg env's step in 11-12 s instead of 17 s at -O0 (RESULTS.md, 2026-12-21: the suite
+# 16 min 25 s -> 11 min 31 s). A conv net's training step runs ~10x slower at -O0, so the tests
+# keep their training loops short. Numbers may differ from the defaults' in the last bits. Put
+# either flag in XLA_FLAGS yourself to choose otherwise. Newer XLA drops the emitter flag, and XLA
+# aborts the process on a flag it does not know, so it is tried in a subprocess first (~2 s; once,
+# when XLA takes it: the pytest-xdist workers then inherit it in XLA_FLAGS).
 if os.environ["JAX_PLATFORMS"] == "cpu":
     at_o0 = _with_flag(os.environ.get("XLA_FLAGS", ""), "xla_backend_optimization_level", "0")
     elemental = _with_flag(at_o0, "xla_cpu_use_fusion_emitters", "false")
@@ -57,6 +57,7 @@ from envs.group_orientation import GroupConfig, GroupOrientation  # noqa: E402
 
 
 def pytest_collection_modifyitems(config, items):
+    _assign_xdist_groups(items)
     if jax.default_backend() == "cpu":
         skip = pytest.mark.skip(reason="needs an accelerator")
         for item in items:
@@ -67,7 +68,7 @@ def pytest_collection_modifyitems(config, items):
 def jit_at_o2(fn):
     """jax.jit compiling `fn` at XLA's -O2 despite the suite's -O0: for a test's own loop of conv
     training steps, run-bound where the suite is compile-bound (a conv net's gradient: 5 ms a step
-    at -O2 against 54 ms at -O0 for 0.1 s more compile, session 39)."""
+    at -O2 against 54 ms at -O0 for 0.1 s more compile, RESULTS.md, 2026-12-21)."""
     return jax.jit(fn, compiler_options={"xla_backend_optimization_level": 2})
 
 
@@ -99,3 +100,38 @@ def group_states(group_batched):
     state0 = reset(jax.random.split(jax.random.PRNGKey(0), NUM_WORLDS))
     state1 = step(state0, jax.numpy.zeros((NUM_WORLDS, 1)))
     return state0, state1
+
+
+# Files whose tests share one worker with the contract test's run of that task (pytest-xdist's
+# loadgroup: one group per task's cpu-smoke run, one group per other file), so the run each needs
+# is trained once per suite (the `smoke_run` fixture below).
+RUN_GROUPS = {"test_group_task.py": "run-group", "test_peg_task.py": "run-peg"}
+
+
+def _assign_xdist_groups(items) -> None:
+    for item in items:
+        name = Path(str(item.fspath)).name
+        group = RUN_GROUPS.get(name, name)
+        callspec = getattr(item, "callspec", None)
+        if name == "test_task_contract.py" and callspec and "task_name" in callspec.params:
+            group = f"run-{callspec.params['task_name']}"
+        item.add_marker(pytest.mark.xdist_group(group))
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """get(task) -> (run folder, train.py argv) of one cpu-smoke run of that task, trained on the
+    first call of the worker and shared by every test after."""
+    import train as train_cli
+
+    runs = {}
+
+    def get(task: str):
+        if task not in runs:
+            run = tmp_path_factory.mktemp(f"smoke-{task}") / "run"
+            argv = ["--preset", "cpu-smoke", f"--config.task={task}", f"--config.run_dir={run}"]
+            assert train_cli.main(argv) == 0
+            runs[task] = (run, argv)
+        return runs[task]
+
+    return get

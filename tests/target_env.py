@@ -40,7 +40,7 @@ class TargetEnv(Env):
 # PPO small enough for CPU tests that still learns the task (reward -13 -> about 0 per episode).
 # Faster settings learned and then fell back on some seeds or XLA versions (3e-3, and 1e-3 even
 # with the gradient clipped); at 5e-4 with clipping at 1.0, seeds 0-7 end at -0.02 to -0.23 on
-# jax 0.10.2 and 0.11.2, each policy within 0.35 of its target (RESULTS.md, sessions 36-40).
+# jax 0.10.2 and 0.11.2, each policy within 0.35 of its target (RESULTS.md, 2026-12-21).
 TINY = ppo.PPOConfig(
     observation="privileged",
     num_timesteps=40_000,

@@ -14,7 +14,7 @@ import pytest
 from target_env import TINY, TargetEnv
 
 from mvt_jax import compat, evaluate, files, group_study, pretrain
-from mvt_jax.data.group import to_uint8
+from mvt_jax.images import to_uint8
 from mvt_jax.models.conv_vae import VAE
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation, frozen_encoder

@@ -20,6 +20,7 @@ from envs.group_orientation import GroupConfig, GroupOrientation
 from mvt_jax import config as config_lib
 from mvt_jax import sharding
 from mvt_jax.config import require
+from mvt_jax.images import to_uint8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,11 +44,6 @@ class GroupDataConfig:
             "data.zero_action_target must be >= 0 (or -1: keep all), "
             f"got {self.zero_action_target}",
         )
-
-
-def to_uint8(image: jax.Array) -> jax.Array:
-    """[0, 1] float image -> uint8 (rounded), the storage format of every dataset."""
-    return jnp.round(jnp.clip(image, 0.0, 1.0) * 255.0).astype(jnp.uint8)
 
 
 @functools.lru_cache(maxsize=8)

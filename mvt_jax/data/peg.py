@@ -30,7 +30,7 @@ from mvt_jax import config as config_lib
 from mvt_jax import sharding
 from mvt_jax.config import require
 from mvt_jax.data import store
-from mvt_jax.data.group import to_uint8
+from mvt_jax.images import to_uint8
 
 # Bumped when the keys of a sample change (2: `tip_offset` added; 3: `reward`), so shards written
 # before are collected again rather than mixed with new ones.
@@ -65,7 +65,7 @@ def _collect_chunk(env_type: type[PegInsertion], env_cfg, cfg: PegDataConfig, wo
     Cached per (env class, env config, data config, worlds), an env being a function of its
     config: collecting again in the same process (resuming a lost shard, checking a dataset)
     reuses the compiled program. The persistent cache does not cover that case: a second
-    lowering in one process can differ in text from the first (RESULTS.md, session 18).
+    lowering in one process can differ in text from the first (RESULTS.md, 2026-12-17).
     """
     env = env_type(env_cfg)
 

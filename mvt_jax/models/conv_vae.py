@@ -31,7 +31,7 @@ class VAEConfig:
     # The report's last layer is a ReLU, and it is the default: with a sigmoid (Adam 1e-3) the
     # mostly white images' logits ended at 29 +- 10, the image MSE never moved from its first
     # epoch, the decoder never read z and the KL alone collapsed the encoder (RESULTS.md,
-    # session 7). A sigmoid keeps reconstructions inside [0, 1].
+    # 2026-12-15). A sigmoid keeps reconstructions inside [0, 1].
     image_activation: Literal["relu", "sigmoid"] = "relu"
     # How each x2 step of the decoder upsamples: the report's stride-2 transposed convolution, or
     # a 3x3 convolution to 4x the channels rearranged into a 2x2 block of pixels (sub-pixel):

@@ -6,7 +6,8 @@ expert fuses them (precision-weighted); z is drawn by reparameterisation. An act
 z into the action-conditioned feature that the contact and next-pose heads read; a pairing head
 reads z; a FlowNet-style decoder with skip connections from the RGB encoder predicts the optical
 flow t -> t+1 and its mask at a quarter of the input size, upsampled to the input size.
-Layer sizes follow REFERENCE.md section A (the released code); LeakyReLU(0.1) throughout.
+Layer sizes follow the released code (stanford-iprl-lab/multimodal_representation);
+LeakyReLU(0.1) throughout.
 
 Ablations are config fields: any modality off (its expert is left out of the product),
 `fusion="deterministic"` (concatenated features -> MLP -> z, no KL), and
@@ -26,7 +27,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from envs.peg_insertion import PROPRIO_POSE
 from mvt_jax.config import require
 
 MODALITIES = ("rgb", "depth", "ft", "proprio")
@@ -78,11 +78,14 @@ class MultimodalConfig:
     # statistic is what the product throws away (the exponent of the experts' agreement).
     pairing_disagreement: bool = False
     # Not in the papers (False: their head predicts the next pose itself): the head predicts the
-    # change from the pose now (proprio's tip and yaw, PROPRIO_POSE), which is added back, so
+    # change from the pose now (proprio's tip and yaw, proprio_pose), which is added back, so
     # the label, loss and scores are unchanged. Holding the pose scores 20x below every model's
     # absolute head at CPU size, but this head, at the papers' weight, lands on the held pose
     # and learns no motion; at 1e4 it does, and contact and pairing collapse (RESULTS.md, s. 22).
     next_pose_from_now: bool = False
+    # The entries of the proprio vector that make up the pose `ee_next` holds one step later
+    # (the peg env's PROPRIO_POSE: tip x, y, z and yaw).
+    proprio_pose: tuple[int, ...] = (0, 1, 2, 6)
 
     def validate(self) -> None:
         # Six stride-2 convolutions and a flow decoder that climbs back from stride 64.
@@ -344,7 +347,7 @@ class MultimodalModel(nn.Module):
             "ee_next": self.ee(feature),
         }
         if self.config.next_pose_from_now:
-            out["ee_next"] = out["ee_next"] + batch["proprio"][:, PROPRIO_POSE]
+            out["ee_next"] = out["ee_next"] + batch["proprio"][:, self.config.proprio_pose]
         if "rgb" in self.config.modalities:
             out["flow"], out["flow_mask_logit"] = self.flow(feature, skips)
         if self.config.scene_depth_size:
@@ -369,7 +372,7 @@ class MultimodalModel(nn.Module):
 
 @dataclasses.dataclass(frozen=True)
 class LossWeights:
-    """The released code's weights (REFERENCE.md section A)."""
+    """The released code's weights (stanford-iprl-lab/multimodal_representation)."""
 
     flow: float = 10.0
     flow_mask: float = 1.0
@@ -448,8 +451,9 @@ def _bce(logits, labels):
     return jnp.mean(optax.sigmoid_binary_cross_entropy(logits, labels))
 
 
-def representation_loss(model: MultimodalModel, weights: LossWeights):
-    """loss(params, batch, rng) -> (scalar, metrics) for the self-supervised objectives.
+def representation_terms(model: MultimodalModel):
+    """terms(params, batch, rng, train) -> {term: scalar}: each self-supervised objective's batch
+    mean (pretrain.fit weighs and sums them; representation_loss below does the same).
 
     batch: rgb [B, H, W, 3], depth [B, H, W, 1], ft [B, 32, 6], proprio [B, 8], action [B, 4],
     flow [B, H, W, 2], flow_mask [B, H, W] (visibility), contact_next [B], ee_next [B, 4], and
@@ -458,7 +462,7 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
     """
     cfg = model.config
 
-    def loss(params, batch, rng):
+    def terms_of(params, batch, rng, train=True):
         out = model.apply({"params": params}, batch, rng)
         if cfg.objective == "reconstruction":
             targets = reconstruction_targets(batch, cfg.modalities)
@@ -466,11 +470,9 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
                 f"recon_{m}": jnp.mean(jnp.square(out["recon"][m] - targets[m]))
                 for m in cfg.modalities
             }
-            total = weights.reconstruction * sum(terms.values())
             if cfg.fusion == "poe":
                 terms["kl"] = kl_divergence(out["mean"], out["variance"])
-                total = total + weights.kl * terms["kl"]
-            return total, {f"loss/{k}": v for k, v in terms.items()}
+            return terms
         terms = {
             "contact": _bce(out["contact_logit"], batch["contact_next"]),
             "paired": _bce(out["paired_logit"], jnp.ones_like(out["paired_logit"])),
@@ -499,10 +501,24 @@ def representation_loss(model: MultimodalModel, weights: LossWeights):
             terms["reward"] = jnp.mean(jnp.square(out["reward_next"] - batch["reward"]))
         if cfg.fusion == "poe":
             terms["kl"] = kl_divergence(out["mean"], out["variance"])
-        total = sum(getattr(weights, name) * value for name, value in terms.items())
-        metrics = {f"loss/{k}": v for k, v in terms.items()}
-        probs = jax.nn.sigmoid(out["contact_logit"])
-        metrics["contact_accuracy"] = jnp.mean((probs > 0.5) == (batch["contact_next"] > 0.5))
-        return total, metrics
+        return terms
+
+    return terms_of
+
+
+def term_weight(weights: LossWeights, term: str) -> float:
+    """The weight of one of representation_terms' terms (each reconstruction term: the one
+    `reconstruction` weight)."""
+    return weights.reconstruction if term.startswith("recon_") else getattr(weights, term)
+
+
+def representation_loss(model: MultimodalModel, weights: LossWeights):
+    """loss(params, batch, rng) -> (scalar, metrics): representation_terms weighed and summed."""
+    terms_of = representation_terms(model)
+
+    def loss(params, batch, rng):
+        terms = terms_of(params, batch, rng)
+        total = sum(term_weight(weights, name) * value for name, value in terms.items())
+        return total, {f"loss/{k}": v for k, v in terms.items()}
 
     return loss

@@ -19,32 +19,8 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 
-from mvt_jax import group_study, pretrain
-from mvt_jax.data.group import to_uint8
-from mvt_jax.models.conv_vae import VAE
-
 OBSERVATIONS = ("latent", "privileged", "pixels")
 Encoder = Callable[[dict[str, jax.Array]], jax.Array]  # one world's obs dict -> z [latent]
-
-
-def frozen_encoder(checkpoint) -> tuple[Encoder, int]:
-    """(encode, latent size) from a VAE checkpoint of the group study (see vae_encoder)."""
-    name, model, params, _ = group_study.load_checkpoint(checkpoint)
-    if not isinstance(model, VAE):
-        raise ValueError(f"{checkpoint} holds a {name} model, not a VAE: it has no latent")
-    return vae_encoder(model, params), model.config.latent_dim
-
-
-def vae_encoder(model: VAE, params, image_key: str = "pixels/rgb") -> Encoder:
-    """The mean of q(z | x) of the image quantised as the training data were, with the
-    parameters held constant."""
-    params = jax.lax.stop_gradient(params)
-
-    def encode(obs: dict[str, jax.Array]) -> jax.Array:
-        x = pretrain.to_float_images(to_uint8(obs[image_key]))[None]
-        return model.apply(params, x, method=VAE.encode)[0]
-
-    return encode
 
 
 class PolicyObservation(Wrapper):

@@ -4,6 +4,7 @@ policy saved and reloaded through orbax.
 A run of `train` writes into its folder:
   checkpoints/<step>/   brax's own per-evaluation checkpoints (normaliser, policy, value params)
   policy/               the final parameters and policy.json (what load_policy rebuilds)
+  finished.json         written last, once policy/ is saved (files.mark_finished)
   progress.jsonl        one record per evaluation (step, eval reward, losses, steps/s) and
                         per stretch of brax's training episodes (`episode/sum_reward` ...)
 An interrupted run restarts from its newest checkpoint for the remaining steps (the optimiser's
@@ -60,7 +61,6 @@ class PPOConfig:
     """brax PPO for either task. The policy is a small MLP on z (two layers, as in the papers)."""
 
     observation: str = "latent"  # latent | privileged | pixels
-    encoder: str = "vae1"  # which study model's encoder gives the latent
     num_timesteps: int = 300_000
     num_envs: int = 64
     episode_length: int = 200  # the task never ends: episodes are cut, brax bootstraps the cut
@@ -262,6 +262,7 @@ def _save_selected(out: Path, folder: Path, cfg: PPOConfig, env, params, extra: 
         extra = {**extra, "selected": {"step": step, "eval_reward": reward, "from": str(path)}}
         print(f"[ppo] keeping the checkpoint of step {step} (brax eval reward {reward:.1f})")
     save_policy(out, cfg, env, params, extra)
+    files.mark_finished(folder)  # last: the run's policy is saved
 
 
 def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, desc="ppo"):
@@ -272,7 +273,7 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
     cfg.validate()
     folder = Path(folder).resolve()
     out = policy_folder(folder)
-    if (out / "policy.json").exists():
+    if files.is_finished(folder):
         print(f"[ppo] reusing {out}")
         return out
     done_steps, restore = 0, None
@@ -471,7 +472,7 @@ def save_policy(folder: Path, cfg: PPOConfig, env, params, extra: dict) -> None:
         "action_size": env.action_size,
         **extra,
     }
-    files.write_json(folder / "policy.json", meta)  # last: it marks the policy finished
+    files.write_json(folder / "policy.json", meta)
 
 
 def load_policy(folder: Path, deterministic: bool = True, checkpoint: Path | None = None):
@@ -484,6 +485,7 @@ def load_policy(folder: Path, deterministic: bool = True, checkpoint: Path | Non
     folder = Path(folder).resolve()
     meta = json.loads((folder / "policy.json").read_text())
     source = Path(checkpoint).resolve() if checkpoint else folder / "params"
+    meta["ppo"].pop("encoder", None)  # group-task policies saved while PPOConfig named it
     observation_size = {k: tuple(v) for k, v in meta["observation_size"].items()}
     return _policy(
         config_lib.from_dict(PPOConfig, meta["ppo"]),

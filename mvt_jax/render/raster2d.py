@@ -13,7 +13,7 @@ Per-pixel math is written on the x and y components (no reductions over the 2-ve
 polygon-edge axes), so each shape is purely elementwise for XLA to fuse. A scene is best given as
 layers (`composite`): shapes of one kind evaluated together along a layer axis, then composited by
 one of three equivalent programs. A chain of per-layer code fused into one kernel compiled for
-about a minute on an H100 (RESULTS.md, session 5).
+about a minute on an H100 (RESULTS.md, 2026-12-14).
 """
 
 from __future__ import annotations

@@ -1,14 +1,12 @@
-"""The peg task's pipeline behind `python train.py --config.task=peg`: a run folder and its stages.
+"""The peg-insertion task with vision and touch (after Lee et al., "Making Sense of Vision and
+Touch"): insert a peg into a hole from RGB, depth, force/torque and proprioception.
 
-Stages: `collect` mixed heuristic/random episodes into shards on disk (resumable), `pretrain` Lee
-et al.'s representation once per entry of `representations` (the full model and its ablations),
-`ppo` on what each entry of `policies` sees (`latent`: the frozen z of every representation plus
-proprio; `privileged`: the hole-relative state, the upper bound), then `evaluate` every policy
-beside the scripted heuristic and random actions by insertion success, and write report.md.
-A finished stage is reused when the folder is opened again; an interrupted collection resumes at
-its first missing shard, a representation from its last mid-training save (epoch_checkpoint)
-and PPO from its newest checkpoint. Once every representation is trained the dataset is not
-read again, so a run folder copied without data/ still resumes and finishes.
+collect   mixed heuristic/random episodes into shards on disk (resumable, data/peg.py)
+pretrain  Lee et al.'s representation once per entry of `representations` (the full model and
+          the papers' ablations, peg_representation.py)
+ppo       on what each entry of `policies` sees (`latent`: the frozen z of every representation
+          plus proprio; `privileged`: the hole-relative state, the upper bound)
+evaluate  insertion success of every policy beside the scripted heuristic and random actions
 """
 
 from __future__ import annotations
@@ -24,18 +22,16 @@ import jax
 import numpy as np
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action, random_action
-from mvt_jax import config as config_lib
 from mvt_jax import evaluate, files, viz
-from mvt_jax import peg_representation as rep
 from mvt_jax.config import require
 from mvt_jax.data import peg as peg_data
-from mvt_jax.data.group import to_uint8
 from mvt_jax.epoch_checkpoint import EpochCheckpoint
+from mvt_jax.images import to_float_images, to_uint8
 from mvt_jax.models.multimodal import MODALITIES
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation
-from mvt_jax.pretrain import to_float_images
-from mvt_jax.run_folder import StageClock, log_metrics, train_ppo, write_report
+from mvt_jax.tasks import peg_representation as rep
+from mvt_jax.tasks.base import Dataset, PolicySpec, Report, Run, Task
 
 
 def _model_change(**fields) -> Callable:
@@ -90,7 +86,6 @@ PAPER_SUCCESS = {
 }
 PEG_POLICIES = ("latent", "privileged")
 INSERTION_FIGURE = "insertion_success.png"  # share of episodes inserted against control step
-STAGES = ("collect", "pretrain", "ppo", "evaluate")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -297,37 +292,9 @@ PRESETS = {
 }
 
 
-def make_config(preset: str, overrides) -> PegTrainConfig:
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {list(PRESETS)}")
-    cfg = config_lib.apply_overrides(PRESETS[preset](), overrides)
-    cfg.validate()
-    return cfg
-
-
 def representation_config(cfg: PegTrainConfig, name: str) -> rep.RepresentationConfig:
     """The representation config of one ablation (seeded like the full model)."""
     return dataclasses.replace(ABLATIONS[name](cfg.representation), seed=cfg.seed)
-
-
-# --- stages ---------------------------------------------------------------------------------
-def stage_collect(folder: Path, cfg: PegTrainConfig) -> dict:
-    start = time.perf_counter()
-    data = peg_data.collect(
-        PegInsertion(cfg.env), cfg.data, cfg.seed, shard_folder=folder / "data" / "peg"
-    )
-    seconds = time.perf_counter() - start
-    log_metrics(
-        folder,
-        {
-            "stage": "collect",
-            "data/samples": int(data["action"].shape[0]),
-            "data/seconds": seconds,  # reading shards back counts too
-            "data/contact_fraction": float(np.mean(data["contact_next"])),
-            "data/success_fraction": float(np.mean(data["success"])),
-        },
-    )
-    return data
 
 
 def summarise_dataset(data: dict, cfg: PegTrainConfig) -> str:
@@ -343,57 +310,10 @@ def summarise_dataset(data: dict, cfg: PegTrainConfig) -> str:
     )
 
 
-def representation_folder(folder: Path, name: str) -> Path:
-    return folder / "representations" / name
-
-
-DATASET_SUMMARY = "dataset.txt"  # summarise_dataset's lines, for runs resumed without the data
-FINISHED = "finished.json"  # written in a representation's folder once it is trained
-
-
-def representation_trained(folder: Path, name: str) -> bool:
-    return (representation_folder(folder, name) / FINISHED).exists()
-
-
-def saved_dataset_summary(folder: Path, cfg: PegTrainConfig) -> str | None:
-    """The dataset's summary when no stage left needs the dataset itself (every representation
-    trained, the summary saved), else None. The shards are then neither read back (23-28 s
-    per resumed process at the `gpu` preset on an H100) nor needed on disk."""
-    path = folder / DATASET_SUMMARY
-    trained = all(representation_trained(folder, r) for r in cfg.representations)
-    return path.read_text() if trained and path.exists() else None
-
-
-def stage_pretrain(folder: Path, cfg: PegTrainConfig, data: dict | None) -> dict[str, Path]:
-    """Trains (or reuses) every representation; returns {name: checkpoint folder}. data may be
-    None only when every representation is already trained."""
-    done = {}
-    for name in cfg.representations:
-        out = representation_folder(folder, name)
-        finished = out / FINISHED
-        if finished.exists():
-            print(f"[pretrain] reusing {out}")
-        else:
-            partial = EpochCheckpoint.of_model(out)  # resumes a training killed mid-way
-            _, history = rep.train(
-                data,
-                representation_config(cfg, name),
-                out,
-                log=lambda r, name=name: log_metrics(folder, dict(r, model=name)),
-                checkpoint=partial,
-            )
-            files.write_json(finished, {"train_seconds": partial.elapsed(), "history": history})
-            partial.clear()
-            viz.metric_panels(
-                history, representation_panels(history), folder / "figures" / f"{name}.png", name
-            )
-        done[name] = out
-    return done
-
-
 def representation_panels(history: list[dict]) -> dict[str, list[str]]:
     """What the representation's figure shows: loss terms, then held-out quality."""
-    terms = sorted(k for k in history[0] if k.startswith("train/loss/"))
+    totals = ("train/loss/l2", "train/loss/total")  # l2: none here; total: the terms' sum
+    terms = sorted(k for k in history[0] if k.startswith("train/loss/") and k not in totals)
     return {
         "train loss terms": terms,
         "validation loss": ["val/loss"],
@@ -411,12 +331,6 @@ def representation_panels(history: list[dict]) -> dict[str, list[str]]:
         "episode contrast accuracy (val)": ["val/episode_contrast_accuracy"],
         "input reconstruction MSE (val)": [f"val/recon_{m}_mse" for m in MODALITIES],
     }
-
-
-def frozen_encoder(checkpoint: Path):
-    """(encode(obs) -> z, latent size) of a saved representation (see representation_encoder)."""
-    model, params, _ = rep.load_representation(checkpoint)
-    return representation_encoder(model, params), model.config.latent_dim
 
 
 def representation_encoder(model: rep.MultimodalModel, params):
@@ -454,15 +368,6 @@ def acting_env(
     return PegInsertion(env_cfg)
 
 
-def policy_env(cfg: PegTrainConfig, name: str, representations: dict[str, Path], env=None):
-    """The peg env as the PPO policy `name` sees it (actions already in [-1, 1]); `env` is the
-    one to wrap (evaluation's, shared by every policy), else one made for this policy."""
-    if name == "ppo-privileged":
-        return PolicyObservation(env or acting_env(cfg, images=False), "privileged")
-    encode = frozen_encoder(representations[name.removeprefix("ppo-latent-")])[0]
-    return latent_policy_env(env or acting_env(cfg), encode)
-
-
 def latent_policy_env(env: PegInsertion, encode) -> PolicyObservation:
     """What a latent peg policy reads: obs['state'] = z of `encode` + proprio."""
     return PolicyObservation(env, "latent", encode, extra_keys=("proprio",))
@@ -476,15 +381,6 @@ def policy_names(cfg: PegTrainConfig) -> list[str]:
         else:
             names.append(policy_name(kind))
     return names
-
-
-def stage_ppo(folder: Path, cfg: PegTrainConfig, representations: dict[str, Path]) -> dict:
-    trained = {}
-    for name in policy_names(cfg):
-        env = policy_env(cfg, name, representations)
-        run_cfg = policy_ppo_config(cfg, name)
-        trained[name] = train_ppo(folder, name, env, run_cfg, folder / "ppo" / name, cfg.seed)
-    return trained
 
 
 def policy_ppo_config(cfg: PegTrainConfig, name: str) -> ppo.PPOConfig:
@@ -525,88 +421,6 @@ def success_rates(
     return rates
 
 
-def run_policies(
-    cfg: PegTrainConfig, env: PegInsertion, folder: Path, policies: dict[str, Path]
-) -> dict:
-    """{name: evaluate.StateAct}: the heuristic, random actions and every PPO policy of the run."""
-    representations = {r: representation_folder(folder, r) for r in cfg.representations}
-    scored: dict[str, evaluate.StateAct] = {
-        "heuristic": lambda state, key: heuristic_action(env, state),
-        "random": lambda state, key: random_action(key),
-    }
-    for name, policy_dir in policies.items():
-        wrapped = policy_env(cfg, name, representations, env)
-        act = ppo.load_policy(policy_dir)[0]
-        scored[name] = lambda state, key, act=act, wrapped=wrapped: act(
-            wrapped.observe(state.obs), key
-        )
-    return scored
-
-
-def score_run(
-    cfg: PegTrainConfig, folder: Path, policies: dict[str, Path], eval_cfg=None
-) -> list[dict]:
-    """Insertion success of the heuristic, random actions and every PPO policy, same worlds."""
-    eval_cfg = eval_cfg or cfg.eval
-    env = acting_env(cfg, eval_cfg.steps)
-    scored = run_policies(cfg, env, folder, policies)
-    rates = success_rates(env, scored, eval_cfg.episodes, eval_cfg.steps, cfg.seed + 1)
-    rows = []
-    for name, rate in rates.items():
-        row = {"policy": name, **rate}
-        if name in policies:
-            meta = json.loads((Path(policies[name]) / "policy.json").read_text())
-            row["train_seconds"] = meta["train_seconds"]
-        rows.append(row)
-    return rows
-
-
-def stage_evaluate(
-    folder: Path, cfg: PegTrainConfig, policies: dict[str, Path], eval_cfg=None
-) -> list[dict]:
-    """score_run, reusing folder/eval.json when it scored the same policies with the same
-    settings; the run's own settings (cfg.eval) are saved there."""
-    eval_cfg = eval_cfg or cfg.eval
-    path = folder / "eval.json"
-    if path.exists():
-        saved = json.loads(path.read_text())
-        names = [r["policy"] for r in saved["rows"]]
-        same_settings = config_lib.as_current(type(eval_cfg), saved["eval"])
-        if same_settings == config_lib.to_dict(eval_cfg) and names == [
-            "heuristic",
-            "random",
-            *policies,
-        ]:
-            print(f"[eval] reusing {path}")
-            return saved["rows"]
-    rows = score_run(cfg, folder, policies, eval_cfg)
-    if eval_cfg == cfg.eval:
-        title = f"{eval_cfg.episodes} episodes"
-        figure = folder / "figures" / INSERTION_FIGURE
-        viz.step_curves(rows, "inserted_by_step", "share inserted", figure, title, share=True)
-        files.write_json(path, {"eval": config_lib.to_dict(eval_cfg), "rows": rows})
-        success = {f"eval/{r['policy']}/success": r["success_at_end"] for r in rows}
-        log_metrics(folder, {"stage": "eval", **success})
-    return rows
-
-
-def load_run(folder: Path) -> tuple[PegTrainConfig, dict[str, Path], dict[str, Path]]:
-    """(config, finished representations, finished PPO policies) of a peg run folder."""
-    folder = Path(folder)
-    cfg = config_lib.from_dict(PegTrainConfig, json.loads((folder / "config.json").read_text()))
-    representations = {
-        r: representation_folder(folder, r)
-        for r in cfg.representations
-        if representation_trained(folder, r)
-    }
-    policies = {
-        name: ppo.policy_folder(folder / "ppo" / name)
-        for name in policy_names(cfg)
-        if (ppo.policy_folder(folder / "ppo" / name) / "policy.json").exists()
-    }
-    return cfg, representations, policies
-
-
 def representation_rows(representations: dict[str, Path]) -> list[dict]:
     """The best validation epoch's quality scores of each representation."""
     keys = (
@@ -622,7 +436,7 @@ def representation_rows(representations: dict[str, Path]) -> list[dict]:
     rows = []
     for name, path in representations.items():
         meta = json.loads((path / "model.json").read_text())
-        finished = json.loads((path / FINISHED).read_text())
+        finished = files.finished_record(path)
         row = {"representation": name, "best_epoch": meta["epoch"]}
         row.update({k: meta.get(f"val/{k}") for k in keys})
         row.update({k: v for k, v in meta.items() if k.startswith(rep.PROBE)})
@@ -665,10 +479,18 @@ def representation_table(rep_rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalConfig) -> str:
-    """The report's tables: representation quality, then every policy's insertion success."""
+DATASET_SUMMARY = "dataset.txt"  # summarise_dataset's lines, for runs resumed without the data
+
+
+def frozen_encoder(checkpoint: Path):
+    """(encode(obs) -> z, latent size) of a saved representation (see representation_encoder)."""
+    model, params, _ = rep.load_representation(checkpoint)
+    return representation_encoder(model, params), model.config.latent_dim
+
+
+def success_table(rows: list[dict], eval_cfg: PegEvalConfig) -> str:
+    """Every policy's insertion success as a markdown table."""
     lines = [
-        representation_table(rep_rows),
         f"## Insertion success ({eval_cfg.episodes} episodes x {eval_cfg.steps} control steps)",
         "",
         "| policy | inserted at the end | ever inserted | median first step | paper (sim) |",
@@ -684,46 +506,114 @@ def markdown_tables(rep_rows: list[dict], rows: list[dict], eval_cfg: PegEvalCon
     return "\n".join(lines) + "\n"
 
 
-def train(cfg: PegTrainConfig, folder: Path, stop_after: str = "evaluate") -> Path:
-    """Runs the stages up to `stop_after` into the (opened) run folder; returns it."""
-    cfg.validate()
-    require(stop_after in STAGES, f"stop_after must be one of {STAGES}, got {stop_after!r}")
-    print(f"run folder: {folder}")
-    with StageClock(folder) as clock:
-        with clock.stage("collect"):  # timed even when skipped, as every reused stage is
-            summary = None if stop_after == "collect" else saved_dataset_summary(folder, cfg)
-            if summary is None:
-                data = stage_collect(folder, cfg)
-                summary = summarise_dataset(data, cfg)
-                files.write_text(folder / DATASET_SUMMARY, summary)
-            else:
-                data = None
-                print(f"[collect] skipped: every representation is trained ({DATASET_SUMMARY})")
-        print(summary)
-        if stop_after == "collect":
-            return folder
-        with clock.stage("pretrain"):
-            representations = stage_pretrain(folder, cfg, data)
-        del data  # the PPO and evaluation stages do not read the dataset
-        rep_rows = representation_rows(representations)
-        if stop_after == "pretrain":
-            print(representation_table(rep_rows))  # what a pretraining-only run is for
-            return folder
-        with clock.stage("ppo"):
-            policies = stage_ppo(folder, cfg, representations)
-        if stop_after == "ppo":
-            return folder
-        with clock.stage("evaluate"):
-            rows = stage_evaluate(folder, cfg, policies)
-        tables = markdown_tables(rep_rows, rows, cfg.eval)
-        print(tables)
-        timing = clock.table()
-        write_report(
-            folder,
-            f"peg task, preset `{cfg.preset}`, seed {cfg.seed}, {cfg.env.peg_shape} peg",
-            summary,
-            tables + "\n" + viz.figure_link(folder, INSERTION_FIGURE, "insertion"),
-            (INSERTION_FIGURE,),
-            timing,
+class PegTask(Task):
+    name = "peg"
+    config_class = PegTrainConfig
+    presets = PRESETS
+    score_key = "success_at_end"
+
+    # --- stages ---------------------------------------------------------------------------
+    def collect(self, run: Run) -> Dataset:
+        """The dataset's shards (collected, or read back); only its summary when every
+        representation is trained and the summary saved (a run folder copied without data/)."""
+        cfg, summary_path = run.cfg, run.folder / DATASET_SUMMARY
+        trained = all(files.is_finished(run.representation_folder(r)) for r in cfg.representations)
+        if trained and summary_path.exists():
+            print(f"[collect] skipped: every representation is trained ({DATASET_SUMMARY})")
+            return Dataset(None, summary_path.read_text())
+        start = time.perf_counter()
+        data = peg_data.collect(
+            PegInsertion(cfg.env), cfg.data, cfg.seed, shard_folder=run.folder / "data" / "peg"
         )
-        return folder
+        seconds = time.perf_counter() - start
+        run.log(
+            {
+                "stage": "collect",
+                "data/samples": int(data["action"].shape[0]),
+                "data/seconds": seconds,  # reading shards back counts too
+                "data/contact_fraction": float(np.mean(data["contact_next"])),
+                "data/success_fraction": float(np.mean(data["success"])),
+            }
+        )
+        summary = summarise_dataset(data, cfg)
+        files.write_text(summary_path, summary)
+        return Dataset(data, summary)
+
+    def representations(self, cfg) -> tuple[str, ...]:
+        return tuple(cfg.representations)
+
+    def pretrain(self, run: Run, data, only) -> None:
+        for name in only or run.cfg.representations:
+            out = run.representation_folder(name)
+            if files.is_finished(out):
+                print(f"[pretrain] reusing {out}")
+                continue
+            partial = EpochCheckpoint.of_model(out)  # resumes a training killed mid-way
+            _, history = rep.train(
+                data,
+                representation_config(run.cfg, name),
+                out,
+                log=lambda r, name=name: run.log(dict(r, model=name)),
+                checkpoint=partial,
+            )
+            files.mark_finished(out, {"train_seconds": partial.elapsed(), "history": history})
+            partial.clear()
+            figure = run.figures / f"{name}.png"
+            viz.metric_panels(history, representation_panels(history), figure, name)
+
+    def describe_representations(self, representations) -> str:
+        return representation_table(representation_rows(representations))
+
+    def policies(self, cfg, representations) -> dict[str, PolicySpec]:
+        return {
+            name: PolicySpec(
+                wrap=lambda env, name=name: self.policy_env(cfg, name, representations, env),
+                ppo=policy_ppo_config(cfg, name),
+            )
+            for name in policy_names(cfg)
+        }
+
+    def policy_env(self, cfg, name: str, representations, env=None) -> PolicyObservation:
+        """The peg env as the PPO policy `name` sees it (actions already in [-1, 1]); `env` is
+        the one to wrap (evaluation's, shared by every policy), else one made for this policy
+        (without images for the privileged policy: nothing to render or compile)."""
+        if name == "ppo-privileged":
+            return PolicyObservation(env or acting_env(cfg, images=False), "privileged")
+        encode = frozen_encoder(representations[name.removeprefix("ppo-latent-")])[0]
+        return latent_policy_env(env or acting_env(cfg), encode)
+
+    # --- evaluation -----------------------------------------------------------------------
+    def eval_config(self, cfg, runs=None, steps=None) -> PegEvalConfig:
+        fields = {"episodes": runs, "steps": steps}
+        return dataclasses.replace(cfg.eval, **{k: v for k, v in fields.items() if v is not None})
+
+    def eval_env(self, cfg, eval_cfg) -> PegInsertion:
+        return acting_env(cfg, eval_cfg.steps)
+
+    def baselines(self, cfg, env) -> dict[str, evaluate.StateAct]:
+        return {
+            "heuristic": lambda state, key: heuristic_action(env, state),
+            "random": lambda state, key: random_action(key),
+        }
+
+    def score(self, cfg, env, acts, eval_cfg, representations) -> list[dict]:
+        """Insertion success of every policy over the same episodes."""
+        rates = success_rates(env, acts, eval_cfg.episodes, eval_cfg.steps, cfg.seed + 1)
+        return [{"policy": name, **rate} for name, rate in rates.items()]
+
+    def format_scores(self, rows, eval_cfg) -> str:
+        return success_table(rows, eval_cfg)
+
+    def report(self, run, dataset_summary, representations, rows, eval_cfg) -> Report:
+        cfg = run.cfg
+        title = f"{eval_cfg.episodes} episodes"
+        figure = run.figures / INSERTION_FIGURE
+        viz.step_curves(rows, "inserted_by_step", "share inserted", figure, title, share=True)
+        described = self.describe_representations(representations)
+        tables = described + "\n" + success_table(rows, eval_cfg)
+        body = tables + "\n" + viz.figure_link(run.folder, INSERTION_FIGURE, "insertion")
+        subtitle = f"peg task, preset `{cfg.preset}`, seed {cfg.seed}, {cfg.env.peg_shape} peg"
+        return Report(subtitle, body, (INSERTION_FIGURE,))
+
+
+TASK = PegTask()

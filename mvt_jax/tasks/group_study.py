@@ -23,10 +23,11 @@ from envs.conversation import wrap_angle
 from mvt_jax import augment, files, losses, pretrain
 from mvt_jax import config as config_lib
 from mvt_jax.config import require
-from mvt_jax.data.group import to_uint8
 from mvt_jax.epoch_checkpoint import EpochCheckpoint
+from mvt_jax.images import to_float_images, to_uint8
 from mvt_jax.models.cnn import CNNPolicy, ConvConfig
 from mvt_jax.models.conv_vae import VAE, VAEConfig
+from mvt_jax.policy.observation import Encoder
 
 MODELS = ("vae1", "vae2", "vae3", "cnn")
 ACTION_LOSSES = ("mse", "wrapped")
@@ -57,7 +58,7 @@ class StudyConfig:
     # penalised (losses.free_bits_kl); the "kl" metric is then the floored value. 0: plain KL.
     # These three keep the image phase's encoder from collapsing while the decoder does not yet
     # read z; procedure 3 learned with image_l2=0, kl_warmup_epochs=5, kl_free_nats=0.5 and the
-    # ReLU image output; with the ReLU output alone it stayed near chance (RESULTS.md, session 7).
+    # ReLU image output; with the ReLU output alone it stayed near chance (RESULTS.md, 2026-12-15).
     kl_free_nats: float = 0.0
     val_fraction: float = 0.1  # of the runs (whole episodes) held out for validation
     # "mse" is the report's; "wrapped" is 2 (1 - cos(prediction - target)), periodic in 2 pi, so
@@ -161,16 +162,19 @@ def terms_fn(model, action_loss: str = "mse", kl_free_nats: float = 0.0):
     return cnn_terms if isinstance(model, CNNPolicy) else vae_terms
 
 
+BEST = "loss/action"  # the validation metric whose minimum picks a model's kept params
+
+
 def phases(name: str, cfg: StudyConfig) -> list[pretrain.Phase]:
     """The report's procedures as training phases."""
     action_only = {"action": cfg.action_weight}
     image_branch = {"kl": cfg.kl_weight, "image": cfg.image_weight}
     warmup = {"kl": cfg.kl_warmup_epochs}
     if name == "cnn":
-        return [pretrain.Phase("action", action_only, None, cfg.epochs, "action")]
+        return [pretrain.Phase("action", action_only, None, cfg.epochs, BEST)]
     if name == "vae1":
         joint = dict(image_branch, **action_only)
-        return [pretrain.Phase("joint", joint, None, cfg.epochs, "action", warmup)]
+        return [pretrain.Phase("joint", joint, None, cfg.epochs, BEST, warmup)]
     first = pretrain.Phase(
         "image",
         image_branch,
@@ -181,7 +185,7 @@ def phases(name: str, cfg: StudyConfig) -> list[pretrain.Phase]:
         l2=cfg.image_l2,
     )
     learners = ("action_decoder",) if name == "vae2" else ("encoder", "action_decoder")
-    return [first, pretrain.Phase("action", action_only, learners, cfg.epochs, "action")]
+    return [first, pretrain.Phase("action", action_only, learners, cfg.epochs, BEST)]
 
 
 def split_by_run(source: np.ndarray, run: np.ndarray, val_fraction: float, seed: int):
@@ -203,9 +207,9 @@ def save_checkpoint(
     extra: dict,
     history: list[dict] | None = None,
 ):
-    """Writes folder/params (orbax), folder/history.json (if given) and, last, folder/model.json:
-    what load_checkpoint rebuilds, and what marks the checkpoint finished for a resumed run;
-    then deletes the training's mid-training save (EpochCheckpoint.of_model)."""
+    """Writes folder/params (orbax), folder/history.json (if given), folder/model.json (what
+    load_checkpoint rebuilds) and, last, the finished marker (files.mark_finished) a resumed run
+    reuses it by; then deletes the training's mid-training save (EpochCheckpoint.of_model)."""
     folder = Path(folder).resolve()
     folder.mkdir(parents=True, exist_ok=True)
     pretrain.save_params(folder / "params", params)
@@ -213,6 +217,7 @@ def save_checkpoint(
         files.write_json(folder / "history.json", history, indent=None)
     meta = {"model": name, "image_shape": list(image_shape), "study": config_lib.to_dict(cfg)}
     files.write_json(folder / "model.json", dict(meta, **extra))
+    files.mark_finished(folder)
     EpochCheckpoint.of_model(folder).clear()  # the training it would resume is saved
 
 
@@ -246,7 +251,7 @@ def checkpoint_policy(folder: str | Path):
 
     def policy(obs, rng):
         # Quantise as the datasets are, so the model sees the pixels it was trained on.
-        image = pretrain.to_float_images(to_uint8(obs["pixels/rgb"]))[None]
+        image = to_float_images(to_uint8(obs["pixels/rgb"]))[None]
         return predict_actions(model, params, image, action_loss)
 
     return name, policy
@@ -255,13 +260,22 @@ def checkpoint_policy(folder: str | Path):
 IMAGE_BRANCH = "image_branch"  # checkpoint of the image phase that vae2 and vae3 share
 
 
+def dihedral_batch(batch: dict, rng: jax.Array) -> dict:
+    """augment.dihedral on an image_batch (pretrain.fit's augment)."""
+    images, targets = augment.dihedral(batch["images"], batch["targets"], rng)
+    return {"images": images, "targets": targets}
+
+
 def _fit_logged(name, params, model, phase_list, cfg, data, split, seed, log, out: Path):
     """(params, history, seconds) of pretrain.fit, resumable from out's mid-training save (which
     save_checkpoint deletes)."""
     partial = EpochCheckpoint.of_model(out)
+    terms = terms_fn(model, cfg.action_loss, cfg.kl_free_nats)
     params, history = pretrain.fit(
         params,
-        terms_fn(model, cfg.action_loss, cfg.kl_free_nats),
+        lambda params, batch, rng, train: terms(
+            params, batch["images"], batch["targets"], rng, train
+        ),
         phase_list,
         data,
         *split,
@@ -272,7 +286,7 @@ def _fit_logged(name, params, model, phase_list, cfg, data, split, seed, log, ou
         seed=seed,
         log=lambda record: log(dict(record, stage="pretrain", model=name)),
         desc=name,
-        augment=augment.dihedral if cfg.augment == "dihedral" else None,
+        augment=dihedral_batch if cfg.augment == "dihedral" else None,
         checkpoint=partial,
     )
     return params, history, partial.elapsed()
@@ -285,7 +299,7 @@ def _image_branch(folder: Path, cfg, image_shape, data, split, seed, log):
     from the same encoder (a controlled comparison) and the study costs one image phase less.
     """
     out = folder / IMAGE_BRANCH
-    if (out / "model.json").exists():
+    if files.is_finished(out):
         print(f"[pretrain] reusing {out}")
         _, _, params, meta = load_checkpoint(out)
         return params, json.loads((out / "history.json").read_text()), meta["train_seconds"]
@@ -322,7 +336,7 @@ def train_models(
     data = {"images": jnp.asarray(arrays["image"]), "targets": jnp.asarray(arrays["action"])}
     for number, name in enumerate(cfg.models):
         out = folder / name
-        if (out / "model.json").exists():
+        if files.is_finished(out):
             print(f"[pretrain] reusing {out}")
             continue
         if only is not None and name not in only:
@@ -359,4 +373,24 @@ def train_models(
 
 def existing_checkpoints(folder: Path, models) -> dict[str, Path]:
     """{name: checkpoint folder} of the models whose checkpoint is complete under folder."""
-    return {m: Path(folder) / m for m in models if (Path(folder) / m / "model.json").exists()}
+    return {m: Path(folder) / m for m in models if files.is_finished(Path(folder) / m)}
+
+
+def frozen_encoder(checkpoint) -> tuple[Encoder, int]:
+    """(encode, latent size) from a VAE checkpoint of the study (see vae_encoder)."""
+    name, model, params, _ = load_checkpoint(checkpoint)
+    if not isinstance(model, VAE):
+        raise ValueError(f"{checkpoint} holds a {name} model, not a VAE: it has no latent")
+    return vae_encoder(model, params), model.config.latent_dim
+
+
+def vae_encoder(model: VAE, params, image_key: str = "pixels/rgb") -> Encoder:
+    """The mean of q(z | x) of the image quantised as the training data were, with the
+    parameters held constant."""
+    params = jax.lax.stop_gradient(params)
+
+    def encode(obs: dict[str, jax.Array]) -> jax.Array:
+        x = to_float_images(to_uint8(obs[image_key]))[None]
+        return model.apply(params, x, method=VAE.encode)[0]
+
+    return encode

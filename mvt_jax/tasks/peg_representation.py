@@ -15,24 +15,22 @@ parameters of the best validation loss are kept as an orbax checkpoint with a JS
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
-from envs.peg_insertion import PROPRIO_POSE, PegConfig, PegInsertion
+from envs.peg_insertion import PROPRIO_POSE
 from mvt_jax import config as config_lib
-from mvt_jax import files, sharding
+from mvt_jax import files
 from mvt_jax.config import require
-from mvt_jax.data.peg import BATCH_KEYS, INDEX_KEYS, PegDataConfig, batch_of, collect
+from mvt_jax.data.peg import BATCH_KEYS, INDEX_KEYS, batch_of
 from mvt_jax.epoch_checkpoint import EpochCheckpoint
 from mvt_jax.models.multimodal import (
+    MODALITIES,
     LossWeights,
     MultimodalConfig,
     MultimodalModel,
@@ -42,17 +40,11 @@ from mvt_jax.models.multimodal import (
     pooled_depth,
     reconstruction_targets,
     representation_loss,
+    representation_terms,
     scene_depth_errors,
+    term_weight,
 )
-from mvt_jax.pretrain import (
-    TrainState,
-    epoch_bar,
-    make_epoch,
-    padded_batches,
-    restore_params,
-    save_params,
-    shuffled_batches,
-)
+from mvt_jax.pretrain import Phase, fit, padded_batches, restore_params, save_params
 
 
 @dataclasses.dataclass(frozen=True)
@@ -277,6 +269,12 @@ def tip_offset_probe(
     return out
 
 
+def loss_weights(cfg: RepresentationConfig) -> dict[str, float]:
+    """The weight of each term representation_terms can return, as pretrain.Phase takes them."""
+    terms = [f.name for f in dataclasses.fields(cfg.weights)] + [f"recon_{m}" for m in MODALITIES]
+    return {term: term_weight(cfg.weights, term) for term in terms}
+
+
 def train(
     data: dict,
     cfg: RepresentationConfig,
@@ -284,16 +282,13 @@ def train(
     log: Callable[[dict], None] = lambda record: None,
     checkpoint: EpochCheckpoint | None = None,
 ):
-    """Trains on data['train_index'], keeps the best validation-loss params in folder.
+    """Trains on data['train_index'] through pretrain.fit and keeps the params of the best
+    validation loss in folder.
 
     checkpoint: saves the progress between epochs and, when it holds a save, resumes from it
     (ending on the params an uninterrupted training would)."""
     cfg.validate()
     train_index, val_index = data["train_index"], data["val_index"]
-    if len(train_index) < cfg.batch_size:
-        raise ValueError(
-            f"{len(train_index)} training samples, fewer than one batch of {cfg.batch_size}"
-        )
     size = data["rgb"].shape[1]
     require(
         size == cfg.model.image_size,
@@ -303,73 +298,43 @@ def train(
         "reward" in data or not cfg.model.reward_head,
         "model.reward_head needs each transition's reward; this data has none (recordings)",
     )
-    mesh = sharding.data_mesh()  # data parallel over all local devices (one: no-op)
-    sharding.check_batch(cfg.batch_size, mesh, "representation.batch_size")
     model = MultimodalModel(cfg.model)
     pairs = cfg.model.episode_contrast
     on_device = {k: jnp.asarray(data[k]) for k in (*BATCH_KEYS, *INDEX_KEYS) if k in data}
-    key = jax.random.PRNGKey(cfg.seed)
     sample = jax.tree.map(jnp.asarray, batch_of(data, train_index[:2], pairs))
+    key = jax.random.PRNGKey(cfg.seed)
     # Jitted, as init_params: eager, this init compiled op by op for 28.3 s on 2 CPU cores
     # against 16.7 s as one program (the same values bit for bit).
     params = jax.jit(model.init)(key, sample, key)["params"]
     loss_fn = representation_loss(model, cfg.weights)
-    optimizer = optax.adam(cfg.learning_rate)
-
-    def step(state: TrainState, data, _unused, index):
-        rng, step_rng = jax.random.split(state.rng)
-        batch = sharding.split_batch(batch_of(data, index, pairs), mesh)
-        grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, batch, step_rng)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        return TrainState(
-            optax.apply_updates(state.params, updates), opt_state, state.step + 1, rng
-        ), metrics
-
-    epoch_fn = make_epoch(loss_fn, optimizer, step=step)
     evaluate = make_evaluate(model, loss_fn)
-    state = sharding.replicate(
-        TrainState(params, jax.jit(optimizer.init)(params), jnp.zeros((), jnp.int32), key), mesh
+    phase = Phase("representation", loss_weights(cfg), None, cfg.epochs, select_best="loss")
+    params, history = fit(
+        params,
+        representation_terms(model),
+        [phase],
+        on_device,
+        train_index,
+        val_index,
+        learning_rate=cfg.learning_rate,
+        batch_size=cfg.batch_size,
+        seed=cfg.seed,
+        gather=lambda data, index: batch_of(data, index, pairs),
+        validate=lambda params: validation_metrics(
+            evaluate, params, on_device, val_index, cfg.batch_size
+        ),
+        micro_batch=0,  # the pairing and episode-contrast terms are over the whole batch
+        log=log,
+        desc="representation",
+        checkpoint=checkpoint,
     )
-    rng = np.random.default_rng(cfg.seed)
-    best, history, first_epoch = np.inf, [], 0
-    checkpoint = checkpoint or EpochCheckpoint(None)
-    resumed = checkpoint.load(rng)
-    if resumed is not None:
-        saved, arrays = resumed
-        state = sharding.replicate(arrays(state), mesh)
-        best, history, first_epoch = saved["best"], saved["history"], saved["epoch"] + 1
-    folder = Path(folder).resolve()
-    for epoch in epoch_bar(first_epoch, cfg.epochs, "representation"):
-        start = time.perf_counter()
-        batches = shuffled_batches(rng, train_index, cfg.batch_size)
-        state, train_metrics = epoch_fn(state, on_device, None, batches)
-        train_metrics = jax.device_get(train_metrics)
-        seconds = time.perf_counter() - start  # training only; validation is not counted
-        record = {
-            "epoch": epoch,
-            "seconds": seconds,
-            "samples_per_s": batches.size / seconds,
-            **{f"train/{k}": float(v) for k, v in train_metrics.items()},
-            **{
-                f"val/{k}": v
-                for k, v in validation_metrics(
-                    evaluate, state.params, on_device, val_index, cfg.batch_size
-                ).items()
-            },
-        }
-        history.append(record)
-        log(record)
-        if record["val/loss"] < best:
-            best = record["val/loss"]
-            save_representation(folder, cfg, state.params, {"epoch": epoch, **record})
-        progress = {"epoch": epoch, "best": float(best), "history": history}
-        checkpoint.maybe_save(state, progress, rng)
-    _, params, meta = load_representation(folder)
-    probe = tip_offset_probe(model, params, data, on_device, cfg.batch_size)
+    best = min(history, key=lambda record: record["val/loss"])
+    meta = {"epoch": best["epoch"], **best}
+    meta.update(tip_offset_probe(model, params, data, on_device, cfg.batch_size))
+    probe = {k: v for k, v in meta.items() if k.startswith(PROBE)}
     if probe:
         log({"epoch": meta["epoch"], **probe})
-        meta.update(probe)
-        files.write_json(folder / "model.json", meta)
+    save_representation(Path(folder).resolve(), cfg, params, meta)
     return params, history
 
 
@@ -407,63 +372,3 @@ def init_params(model: MultimodalModel, seed: int):
     # Jitted: an eager flax init runs every initialiser and layer op by op; one compile instead
     # (the throughput benchmark's latent peg env built in 26.6 s eager, 22.8 s jitted, 2 cores).
     return jax.jit(model.init)(jax.random.PRNGKey(seed), sample)["params"]
-
-
-@dataclasses.dataclass(frozen=True)
-class PegRepresentationRun:
-    """One command's worth: collect a peg dataset, train the representation on it."""
-
-    env: PegConfig = dataclasses.field(default_factory=PegConfig)
-    data: PegDataConfig = dataclasses.field(default_factory=PegDataConfig)
-    representation: RepresentationConfig = dataclasses.field(default_factory=RepresentationConfig)
-    folder: str = "runs/peg-representation"
-
-
-def main(argv: list[str] | None = None) -> int:
-    """python -m mvt_jax.peg_representation [--config.data.num_episodes=256 ...]"""
-    from mvt_jax import cli
-
-    args = cli.parse(argv, main.__doc__, presets=["default"], default_preset="default")
-    run = config_lib.apply_overrides(PegRepresentationRun(), args.overrides)
-    run.data.validate()
-    run.representation.validate()
-    require(
-        run.env.image_size == run.representation.model.image_size,
-        "env.image_size and representation.model.image_size must match",
-    )
-    folder = Path(run.folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    config, saved_config = config_lib.to_dict(run), folder / "config.json"
-    # A training this command was killed in resumes at its last save, if the settings are the
-    # same (the data is collected again, from the same seed).
-    out = folder / "checkpoint"
-    partial = EpochCheckpoint.of_model(out)
-    if partial.path.exists():
-        before = json.loads(saved_config.read_text()) if saved_config.exists() else None
-        if before is not None and config_lib.as_current(PegRepresentationRun, before) == config:
-            print(f"resuming the training saved in {partial.path}")
-        else:
-            print(f"discarding {partial.path}: a training of other settings")
-            partial.clear()
-    files.write_json(saved_config, config)
-    data = collect(PegInsertion(run.env), run.data, seed=run.representation.seed)
-    log = functools.partial(files.append_jsonl, folder / "metrics.jsonl")
-    _, history = train(data, run.representation, out, log, partial)
-    partial.clear()
-    best = min(history, key=lambda r: r["val/loss"])
-    keys = (
-        "val/contact_auroc",
-        "val/contact_auroc_ft_peak",
-        "val/contact_accuracy",
-        "val/pairing_accuracy",
-        "val/ee_mse",
-        "val/ee_mse_hold_baseline",
-        "val/flow_epe",
-        "val/flow_epe_zero_baseline",
-    )
-    print(json.dumps({"best_epoch": best["epoch"], **{k: best.get(k) for k in keys}}, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
