@@ -93,7 +93,9 @@ def evaluate_policies(args, opts) -> int:
         file=sys.stderr,
     )
     print(task.format_scores(rows, eval_cfg))
-    _write_json(opts.json, {"task": task.name, "seed": opts.seed, "eval": _dict(eval_cfg), "rows": rows})
+    _write_json(
+        opts.json, {"task": task.name, "seed": opts.seed, "eval": _dict(eval_cfg), "rows": rows}
+    )
     return 0
 
 

@@ -97,7 +97,9 @@ def policy_rollouts(
     return np.concatenate(done, axis=1)[:, :runs]
 
 
-def cumulative_rewards(env: Env, act: StateAct, rng: jax.Array, runs: int, steps: int) -> np.ndarray:
+def cumulative_rewards(
+    env: Env, act: StateAct, rng: jax.Array, runs: int, steps: int
+) -> np.ndarray:
     """Cumulative reward of each of `runs` independent runs of `steps` steps -> [runs]."""
     return policy_rollouts(env, [act], rng, runs, steps, _reward)[0].sum(-1)
 

@@ -104,7 +104,11 @@ def _finish_stage(folder: Path, stage: str, cfg, **outputs) -> None:
 
 def finished_representations(run: Run, task: Task) -> dict[str, Path]:
     names = task.representations(run.cfg)
-    return {n: run.representation_folder(n) for n in names if files.is_finished(run.representation_folder(n))}
+    return {
+        n: run.representation_folder(n)
+        for n in names
+        if files.is_finished(run.representation_folder(n))
+    }
 
 
 def finished_policies(run: Run, task: Task, representations: dict[str, Path]) -> dict[str, Path]:
@@ -138,7 +142,9 @@ def score_run(run: Run, task: Task, representations, policies, eval_cfg=None) ->
     rows = task.score(run.cfg, env, acts, eval_cfg, representations)
     for row in rows:
         if row["policy"] in policies:
-            meta = json.loads((ppo.policy_folder(policies[row["policy"]]) / "policy.json").read_text())
+            meta = json.loads(
+                (ppo.policy_folder(policies[row["policy"]]) / "policy.json").read_text()
+            )
             row["train_seconds"] = meta["train_seconds"]
     return rows
 
@@ -186,7 +192,9 @@ def train(cfg, folder: Path | None = None, stop_after: str = "evaluate", only=No
             return folder
         with clock.stage("ppo"):
             for name, spec in task.policies(cfg, representations).items():
-                train_ppo(folder, name, spec.wrap(None), spec.ppo, run.policy_folder(name), cfg.seed)
+                train_ppo(
+                    folder, name, spec.wrap(None), spec.ppo, run.policy_folder(name), cfg.seed
+                )
             policies = finished_policies(run, task, representations)
             _finish_stage(folder, "ppo", cfg)
         if stop_after == "ppo":

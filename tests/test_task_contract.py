@@ -120,9 +120,12 @@ class ToyTask(Task):
 
     def policies(self, cfg, representations):
         params = pretrain.restore_params(
-            representations["linear"] / "params", lambda: {"w": jnp.zeros((4, 1)), "b": jnp.zeros(1)}
+            representations["linear"] / "params",
+            lambda: {"w": jnp.zeros((4, 1)), "b": jnp.zeros(1)},
         )
-        wrap = lambda env: PolicyObservation(env or SeeTheTarget(), "latent", linear_encoder(params))
+        wrap = lambda env: PolicyObservation(
+            env or SeeTheTarget(), "latent", linear_encoder(params)
+        )
         return {"ppo-latent": PolicySpec(wrap, cfg.ppo)}
 
     def eval_config(self, cfg, runs=None, steps=None):

@@ -77,7 +77,7 @@ class PPOConfig:
     # A two-phase schedule: > 0 trains the steps from late_from x num_timesteps on at this rate,
     # as a second brax run resumed from the first one's checkpoint (Adam's moments restart; one
     # more compile). On the peg task a fixed 1e-3 peaked and fell, 3e-4 after 900k held
-    # (RESULTS.md, session 12). 0: one phase at learning_rate.
+    # (RESULTS.md, 2026-12-15). 0: one phase at learning_rate.
     late_learning_rate: float = 0.0
     late_from: float = 0.75
     entropy_cost: float = 1e-3
@@ -106,7 +106,7 @@ class PPOConfig:
     # True starts each training env's first episode at a random step of it (that episode is
     # cut sooner, and bootstrapped as brax does any cut), so every unroll mixes all stretches.
     # brax's evaluation episodes are not staggered. It did not stop the peg privileged policy's
-    # collapse at one unroll per iteration (RESULTS.md, session 47).
+    # collapse at one unroll per iteration (RESULTS.md, 2026-12-23).
     stagger_episodes: bool = False
 
     def validate(self) -> None:
@@ -360,7 +360,7 @@ class NothingToEvaluate(Env):
     either way, and the Evaluator resets its env once when built (acting.Evaluator.__init__),
     which compiles and runs the whole reset (MJX, rendering, the frozen encoder) of
     num_eval_envs worlds for nothing (in a cold peg cpu-smoke run on 2 CPU cores, 25 s of XLA
-    compile; RESULTS.md, session 24). This env's reset is a few zeros; brax never steps it, as
+    compile; RESULTS.md, 2026-12-17). This env's reset is a few zeros; brax never steps it, as
     it runs no evaluation with run_evals off."""
 
     def __init__(self, action_size: int):
@@ -478,9 +478,10 @@ def save_policy(folder: Path, cfg: PPOConfig, env, params, extra: dict) -> None:
 def load_policy(folder: Path, deterministic: bool = True, checkpoint: Path | None = None):
     """(policy(obs, rng) -> action in [-1, 1], params) rebuilt from a saved policy folder.
 
-    Not brax's load_policy (it fails on its own checkpoints, REFERENCE.md D): the network is
-    rebuilt from our config and the params restored as saved. `checkpoint` (one of the run's
-    brax checkpoints, see `checkpoints`) takes the params from there instead of the folder's.
+    Not brax's load_policy (brax 0.14.2's fails on its own checkpoints: its
+    mean_kernel_init_fn is None): the network is rebuilt from our config and the params
+    restored as saved. `checkpoint` (one of the run's brax checkpoints, see `checkpoints`) takes
+    the params from there instead of the folder's.
     """
     folder = Path(folder).resolve()
     meta = json.loads((folder / "policy.json").read_text())

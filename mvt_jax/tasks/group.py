@@ -75,8 +75,7 @@ class GroupTrainConfig:
         if "latent" in self.policies:
             require(
                 self.encoder in self.study.models and self.encoder != "cnn",
-                f"encoder={self.encoder!r} must be a VAE of study.models "
-                f"{list(self.study.models)}",
+                f"encoder={self.encoder!r} must be a VAE of study.models {list(self.study.models)}",
             )
         self.eval.validate()
 
@@ -93,7 +92,7 @@ _SMOKE_ENV = GroupConfig(image_size=32, conversation=ConversationConfig(saliency
 _QUICK_ENV = GroupConfig(image_size=64, conversation=ConversationConfig(saliency_grid=16))
 # The action decoder outputs (cos, sin) of the action instead of the report's one angle: it
 # left chance 3-6 epochs sooner (4 runs on two datasets) and ended at about half the angle
-# head's validation action loss (RESULTS.md, session 29).
+# head's validation action loss (RESULTS.md, 2026-12-18).
 QUICK_VAE = VAEConfig(
     upsampling="subpixel", decoder_channels=32, deconv_features=(32, 16), action_head="vector"
 )
@@ -103,21 +102,21 @@ QUICK_VAE = VAEConfig(
 _LEARNING_STUDY = {"learning_rate": 1e-3, "kl_weight": 1e-4, "action_loss": "wrapped"}
 # PPO at GPU scale: 4,096 envs, 40,960 env steps per iteration, 32 minibatches x 4 updates each.
 # Learning rate 3e-4 as in `quick`: at 1e-3 the latent policy plateaued at 0.62 of perfect on an
-# H200 (RESULTS.md, session 7) and on CPU even the privileged state reached only 0.26.
+# H200 (RESULTS.md, 2026-12-15) and on CPU even the privileged state reached only 0.26.
 _GPU_PPO = ppo.PPOConfig(
     num_timesteps=3_000_000,
     num_envs=4096,
     # Small minibatches with the gradient clipped at 1.0: 16 of 256 scored 0.89 of perfect
-    # against 0.61 for 4 of 1,024 unclipped (session 13); 32 of 128 scored 0.87-0.90 in four
+    # against 0.61 for 4 of 1,024 unclipped (2026-12-15); 32 of 128 scored 0.87-0.90 in four
     # runs (mean 0.885) against 0.81-0.91 in six (mean 0.85) for 16 of 256, PPO seeds 0-2 on
-    # two VAEs (RESULTS.md, sessions 13 and 20).
+    # two VAEs (RESULTS.md, 2026-12-15 and 2026-12-17).
     batch_size=128,
     num_minibatches=32,
     max_grad_norm=1.0,
     learning_rate=3e-4,
     num_evals=5,
     num_eval_envs=256,
-    # brax's in-training evaluations took ~30 s of PPO's 76 s here (RESULTS.md, session 13);
+    # brax's in-training evaluations took ~30 s of PPO's 76 s here (RESULTS.md, 2026-12-15);
     # the evaluate stage scores the policy anyway.
     run_evals=False,
 )
@@ -144,30 +143,29 @@ PRESETS = {
         ),
         eval=evaluate.EvalConfig(runs=3, steps=50),
     ),
-    # The CPU default (meant for 10 minutes on 2 cores: 6 min 41 s to 7 min 26 s on an AMD EPYC
-    # in session 31, 8 min 28 s to 15 min 20 s on a drifting Xeon in sessions 18-30): the joint VAE
-    # (procedure 1), then PPO on its latent. Sub-pixel upsampling trains the VAE ~2x faster than
-    # transposed convolutions on a CPU, and a decoder of half the report's widths ~1.7x faster
-    # again (RESULTS.md, sessions 6, 7, 17 and 18).
+    # The CPU default, meant for under 10 minutes on 2 cores (RESULTS.md has each measured wall
+    # time): the joint VAE (procedure 1), then PPO on its latent. Sub-pixel upsampling trains
+    # the VAE ~2x faster than transposed convolutions on a CPU, and a decoder of half the
+    # report's widths ~1.7x faster again (RESULTS.md, 2026-12-14 to 2026-12-17).
     "quick": lambda: _preset(
         "quick",
         env=_QUICK_ENV,
         data=group_data.GroupDataConfig(num_runs=50),
         # No L2 on the convolutions: with the report's 5e-4 the VAE sat at chance for its first
         # 14-22 epochs (4 runs), without it for 11-12 (3 seeds), ending at a validation action
-        # loss of 0.32-0.39 against 0.37-0.86 (RESULTS.md, session 18). 30 epochs even with the
+        # loss of 0.32-0.39 against 0.37-0.86 (RESULTS.md, 2026-12-17). 30 epochs even with the
         # vector action head: on a second dataset 20 of them scored 0.51 (PPO 0.37) of perfect
-        # against 0.69 (0.63) for 30, the angle head's 30 0.62 (0.61) (RESULTS.md, session 29).
+        # against 0.69 (0.63) for 30, the angle head's 30 0.62 (0.61) (RESULTS.md, 2026-12-18).
         study=group_study.StudyConfig(
             models=("vae1",), epochs=30, vae=QUICK_VAE, **_LEARNING_STUDY, l2=0.0
         ),
         # PPO at 3e-4: at 1e-3 it reached 0.26 of perfect even on the privileged state, 0.98 at
-        # 3e-4; on the latent 0.61 against 0.54 (RESULTS.md, session 7). The gradient clipped at
+        # 3e-4; on the latent 0.61 against 0.54 (RESULTS.md, 2026-12-15). The gradient clipped at
         # 1.0, as in `gpu`: unclipped, the training episodes' reward fell 23-62% from its peak in
         # 3 of 6 runs (seeds 0-2, 200k and 400k steps; 0.25-0.61 of perfect), clipped it rose to
-        # the end in all 3 and 200k steps scored 0.53-0.58 (RESULTS.md, session 28). Without brax's
+        # the end in all 3 and 200k steps scored 0.53-0.58 (RESULTS.md, 2026-12-18). Without brax's
         # evaluations (their compiles and runs took ~64 s of a 601 s PPO stage on 2 cores,
-        # RESULTS.md session 27): the curve shows the training episodes, the evaluate stage
+        # RESULTS.md, 2026-12-18): the curve shows the training episodes, the evaluate stage
         # scores the policy.
         ppo=ppo.PPOConfig(
             num_timesteps=200_000,
@@ -186,9 +184,9 @@ PRESETS = {
     ),
     # The one-command GPU pipeline (issue 4: data, VAE, PPO, evaluation in minutes): 64x64, 4x the
     # report's data, the joint VAE with the settings that learn (0.85 of perfect at 60 epochs on
-    # an H200, RESULTS.md session 7), PPO on its latent at 4,096 envs. The vector action head:
+    # an H200, RESULTS.md, 2026-12-15), PPO on its latent at 4,096 envs. The vector action head:
     # PPO on its latent scored 0.94 / 0.97 / 0.98 of perfect over PPO seeds 0-2 (0.95-0.96 over
-    # 50 runs) against the angle head's 0.87-0.90 (RESULTS.md, sessions 20 and 42).
+    # 50 runs) against the angle head's 0.87-0.90 (RESULTS.md, 2026-12-17 and 2026-12-21).
     "gpu": lambda: _preset(
         "gpu",
         data=group_data.GroupDataConfig(num_runs=400, zero_action_target=2000),
@@ -202,7 +200,6 @@ PRESETS = {
         ppo=_GPU_PPO,
     ),
 }
-
 
 
 REWARD_FIGURE = "cumulative_reward.png"  # each policy's cumulative reward against step
@@ -231,9 +228,7 @@ def summarise_dataset(arrays: dict[str, np.ndarray], meta: dict) -> str:
 
 def perfect_policy(cfg: GroupConfig) -> evaluate.StateAct:
     """The report's perfect policy: the true wrapped angle to the speaker (0 within 10 deg)."""
-    return lambda state, rng: expert_action(
-        state.obs["privileged_state"][HEADING_ERROR], cfg
-    )[None]
+    return lambda state, rng: expert_action(state.obs["privileged_state"][HEADING_ERROR], cfg)[None]
 
 
 def uniform_random_policy(cfg: GroupConfig) -> evaluate.StateAct:

@@ -70,8 +70,9 @@ ABLATIONS: dict[str, Callable] = {
     "episode_contrast": _model_change(episode_contrast=True),
 }
 NOT_IN_PAPERS = "not in the papers"  # the `paper` preset trains the others
-# Simulated square-peg success the papers report for each (REFERENCE.md section A; the T-RO
-# figures come from a third-party summary and are unverified; no-vision: "mostly stuck").
+# Simulated square-peg success the papers report for each (Lee et al. 2019 and its journal
+# version; the T-RO figures come from a third-party summary and are unverified; no-vision:
+# "mostly stuck").
 PAPER_SUCCESS = {
     "full": "77% (ICRA), 78% (T-RO)",
     "no_haptics": "<5% complete",
@@ -117,10 +118,10 @@ class PegTrainConfig:
     # The privileged policy's own ppo.num_minibatches (0: the same as ppo's): with one 10-step
     # unroll of each of 2,048 envs per iteration it fell from 70 to ~5 eval reward and was at 47
     # after 2.4M steps (0 of 256 inserted), where 8 unrolls per env per iteration (64
-    # minibatches of 256) inserted every peg (RESULTS.md, session 44); the latent policy
-    # learned at the former (93.8%, session 43). What matters is the steps each env runs per
+    # minibatches of 256) inserted every peg (RESULTS.md, 2026-12-22); the latent policy
+    # learned at the former (93.8%, 2026-12-21). What matters is the steps each env runs per
     # iteration, not the iteration's size: one 10-step unroll of 16,384 envs (the same 163,840
-    # steps and Adam steps) collapsed as well (session 46); 40-80 steps per env learned on CPU.
+    # steps and Adam steps) collapsed as well (2026-12-23); 40-80 steps per env learned on CPU.
     privileged_num_minibatches: int = 0
     eval: PegEvalConfig = dataclasses.field(default_factory=PegEvalConfig)
 
@@ -188,7 +189,7 @@ def _representation(**fields) -> rep.RepresentationConfig:
 # disagreement. On CPU (6,400 samples, 10 epochs, two seeds) it lifted held-out pairing accuracy
 # from 0.79 / 0.74 (hidden layer on z alone) to 0.87 / 0.82 (0.91 / 0.86, and 0.83 on a third
 # seed, at 20 epochs), contact AUROC no lower; at the `gpu` preset's 102k samples on an H100,
-# 0.943 (the papers' linear head: 0.80 on an H200) (RESULTS.md, sessions 13 and 20).
+# 0.943 (the papers' linear head: 0.80 on an H200) (RESULTS.md, 2026-12-15 and 2026-12-17).
 _PAIRING_HEAD = dict(pairing_hidden=(128,), pairing_disagreement=True)
 
 
@@ -259,7 +260,7 @@ PRESETS = {
     # and on privileged state, evaluation; goal < 15 min on one H100). The representation is
     # `episode_contrast` (the papers' objectives plus one that needs the hole): on an H200 its
     # latent policy inserted 31 of 32 pegs after 2.1M PPO steps, where the papers' `full` latent
-    # does not place the hole (RESULTS.md, sessions 10 and 13). Every ablation trains its own
+    # does not place the hole (RESULTS.md, 2026-12-15). Every ablation trains its own
     # representation and PPO policy, ~6x the work: `paper`, or add them with
     # --config.representations=full,no_haptics,no_vision,deterministic,no_pairing,reconstruction
     "gpu": lambda: _preset(
@@ -270,7 +271,7 @@ PRESETS = {
         ),
         representations=("episode_contrast",),
         # 20,480 env steps per PPO iteration (one 10-step unroll of 2,048 envs), ~117
-        # iterations: on CPU the latent policy needed 100-200. The H200 run of session 13 had
+        # iterations: on CPU the latent policy needed 100-200. The H200 run of 2026-12-15 had
         # 1,024 envs (two unrolls per iteration: the same samples and gradient steps); at 1,024
         # worlds the physics bounds the rollout (RESULTS.md, peg env), so 2,048 should take
         # about half the rollout time (not yet measured in PPO). A fixed 1e-3: there it inserted
@@ -285,7 +286,7 @@ PRESETS = {
             num_eval_envs=256,
         ),
         # 8 unrolls of each env per iteration (163,840 steps) for the privileged policy; on an
-        # H200 it reached 872 eval reward by 983k steps and inserted 256 of 256 (session 44).
+        # H200 it reached 872 eval reward by 983k steps and inserted 256 of 256 (2026-12-22).
         privileged_num_minibatches=64,
         eval=PegEvalConfig(episodes=1024, steps=100),
     ),

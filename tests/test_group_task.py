@@ -1,4 +1,5 @@
-"""train.py and eval.py end to end on the cpu-smoke preset (in process, sharing compiled code)."""
+"""The group task beyond the contract every task keeps: the study's figures and scores, its
+checkpoints as eval.py policies, train.py's --models and --stop-after, the CLIs' errors."""
 
 from __future__ import annotations
 
@@ -11,78 +12,56 @@ import pytest
 
 import eval as eval_cli
 import train as train_cli
-from mvt_jax import pipeline
+from mvt_jax import runner
 
 # The cpu-smoke run's own evaluation length: eval.py calls of the same shape reuse its compiled
 # rollouts (through the persistent cache), ~25 s less on a 2-core CPU than a shorter rollout.
-SMOKE_EVAL = pipeline.make_config("cpu-smoke", []).eval
+SMOKE_EVAL = runner.make_config("cpu-smoke", []).eval
 EVAL_ARGS = ["--runs", str(SMOKE_EVAL.runs), "--steps", str(SMOKE_EVAL.steps)]
 
 
-def test_train_collects_writes_a_run_folder_and_resumes(tmp_path, capsys):
-    run = tmp_path / "run"
-    argv = ["--preset", "cpu-smoke", f"--config.run_dir={run}", "--config.seed", "3"]
-    assert train_cli.main(argv) == 0
-    out = capsys.readouterr().out
-    assert "samples collected" in out
+def test_the_group_run_draws_the_study_and_scores_every_model(smoke_run, capsys):
+    run, _ = smoke_run("group")
     for name in (
-        "config.json",
-        "metrics.jsonl",
-        "report.md",
         "figures/dataset.png",
         "data/group_dataset.npz",
         "data/group_dataset.json",
-        "checkpoints/vae1/model.json",
-        "checkpoints/cnn/model.json",
+        "representations/vae1/model.json",
+        "representations/cnn/model.json",
         "figures/vae1_losses.png",
         "figures/vae1_reconstructions.png",
         "figures/vae1_traversal.png",
-        "ppo/latent/policy/policy.json",
         "figures/ppo-latent.png",
-        "eval.json",
         "figures/cumulative_reward.png",
     ):
         assert (run / name).exists(), name
-    assert json.loads((run / "config.json").read_text())["seed"] == 3
     rows = {r["policy"]: r for r in json.loads((run / "eval.json").read_text())["rows"]}
     assert set(rows) == {"perfect", "random", "vae1", "cnn", "ppo-latent"}
     for row in rows.values():  # the figure's curves end at the runs' mean cumulative reward
         assert len(row["cumulative_by_step"]) == SMOKE_EVAL.steps
         assert row["cumulative_by_step"][-1] == pytest.approx(np.mean(row["runs"]), abs=2e-3)
-    report = (run / "report.md").read_text()
-    assert "| cnn |" in report and "| ppo | " in report  # the scores and where the time went
-    drawn = [f"figures/{path.name}" for path in (run / "figures").glob("*.png")]
-    assert all(f"]({name})" in report for name in drawn), drawn  # the report shows every figure
+    assert rows["vae1"]["best_val_action_loss"] > 0 and rows["cnn"]["train_seconds"] > 0
+    assert "| cnn |" in (run / "report.md").read_text()
     # benchmarks/preset_wall_time.py's row reads this folder: its stage times and scores.
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
     import preset_wall_time
 
     seconds = preset_wall_time.stage_seconds(run)
-    assert {f"seconds/{stage}" for stage in (*pipeline.STAGES, "total")} <= set(seconds)
+    assert {f"seconds/{stage}" for stage in (*runner.STAGES, "total")} <= set(seconds)
     assert all(v > 0 for v in seconds.values()), seconds
     ratios = {f"score/{name}": row["ratio_to_perfect"] for name, row in rows.items()}
     assert preset_wall_time.scores(run) == ratios and ratios["score/perfect"] == 1.0
-    # A second run on the same folder reuses every finished stage.
-    assert train_cli.main(argv) == 0
-    out = capsys.readouterr().out
-    for stage in ("[collect] reusing", "[pretrain] reusing", "[eval] reusing"):
-        assert stage in out
     # eval.py scores a checkpoint folder written by train.py.
-    eval_argv = ["--preset", "cpu-smoke", "--policy", str(run / "checkpoints/cnn"), *EVAL_ARGS]
+    checkpoint = str(run / "representations/cnn")
+    eval_argv = ["--preset", "cpu-smoke", "--policy", checkpoint, *EVAL_ARGS]
     assert eval_cli.main(eval_argv) == 0
     assert "cnn" in capsys.readouterr().out
     # ... and refuses to roll it out in an env that renders another image size.
     assert eval_cli.main(eval_argv + ["--config.env.image_size=48"]) == 2
     assert "trained on 32x32" in capsys.readouterr().err
-    # eval.py RUN_DIR scores every policy of the run and writes a GIF of the best one.
-    run_argv = [str(run), *EVAL_ARGS, "--gif-steps", "4"]
-    assert eval_cli.main(run_argv) == 0
-    out = capsys.readouterr().out
-    assert "ppo-latent" in out and "vae1" in out and "perfect" in out
-    (gif,) = (run / "figures").glob("rollout-*.gif")
-    assert f"(figures/{gif.name})" in (run / "report.md").read_text()  # and shows it in the report
-    # ... but refuses a folder made with other settings.
-    assert train_cli.main(argv + ["--config.seed=4"]) == 2
+    # A folder made with other settings is refused.
+    argv = ["--preset", "cpu-smoke", f"--config.run_dir={run}", "--config.seed=4"]
+    assert train_cli.main(argv) == 2
     assert "different config" in capsys.readouterr().err
 
 
@@ -91,9 +70,9 @@ def test_train_stops_after_collect_and_checks_models(tmp_path, capsys):
     argv = ["--preset", "cpu-smoke", f"--config.run_dir={run}"]
     assert train_cli.main(argv + ["--stop-after", "collect"]) == 0
     assert (run / "data/group_dataset.npz").exists()
-    assert not (run / "checkpoints").exists()
+    assert not (run / "representations").exists()
     assert train_cli.main(argv + ["--models", "vae3"]) == 2  # not in the preset's models
-    assert "not in study.models" in capsys.readouterr().err
+    assert "models ['vae3'] are not among this run's representations" in capsys.readouterr().err
 
 
 def test_an_interrupted_train_prints_the_command_that_resumes_its_folder(
@@ -106,7 +85,7 @@ def test_an_interrupted_train_prints_the_command_that_resumes_its_folder(
         opened.append(folder)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(pipeline, "train", interrupted)
+    monkeypatch.setattr(runner, "train", interrupted)
     assert train_cli.main(["--preset", "cpu-smoke", "--config.seed", "5"]) == 130
     err = capsys.readouterr().err
     assert f"kept in {opened[0]}" in err

@@ -1,4 +1,5 @@
-"""`train.py --config.task=peg` end to end on the cpu-smoke preset, resuming, shards, eval.py."""
+"""The peg task beyond the contract every task keeps: shards, the dataset skipped once trained,
+the frozen latent, its configs and ablations, its report, its benchmarks' read-outs of a run."""
 
 from __future__ import annotations
 
@@ -11,46 +12,30 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import eval as eval_cli
 import train as train_cli
 from envs.peg_insertion import PegInsertion
 from mvt_jax import config as config_lib
-from mvt_jax import peg_pipeline, pipeline
-from mvt_jax import peg_representation as rep
+from mvt_jax import runner
 from mvt_jax.data import peg as peg_data
 from mvt_jax.models.multimodal import MultimodalModel
 from mvt_jax.policy import ppo
+from mvt_jax.tasks import peg
+from mvt_jax.tasks import peg_representation as rep
 
 
-@pytest.fixture(scope="module")
-def peg_run(tmp_path_factory):
-    """One cpu-smoke peg run: its folder and the printed output."""
-    run = tmp_path_factory.mktemp("peg") / "run"
-    argv = ["--preset", "cpu-smoke", "--config.task=peg", f"--config.run_dir={run}"]
-    assert train_cli.main(argv) == 0
-    return run, argv
+@pytest.fixture
+def peg_run(smoke_run):
+    """The cpu-smoke peg run the contract test trains (tests/conftest.py: smoke_run)."""
+    return smoke_run("peg")
 
 
-def test_train_writes_a_complete_peg_run_folder(peg_run):
+def test_the_peg_run_keeps_its_shards_and_insertion_curves(peg_run):
     run, _ = peg_run
-    for name in (
-        "config.json",
-        "metrics.jsonl",
-        "report.md",
-        "data/peg/shard-00000.npz",
-        "data/peg/shard-00001.json",
-        peg_pipeline.DATASET_SUMMARY,
-        "representations/full/model.json",
-        "representations/full/finished.json",
-        "figures/full.png",
-        "ppo/ppo-latent-full/policy/policy.json",
-        "eval.json",
-        "figures/insertion_success.png",
-    ):
+    for name in ("data/peg/shard-00000.npz", "data/peg/shard-00001.json", peg.DATASET_SUMMARY):
         assert (run / name).exists(), name
     rows = {r["policy"]: r for r in json.loads((run / "eval.json").read_text())["rows"]}
     assert set(rows) == {"heuristic", "random", "ppo-latent-full"}
-    steps = pipeline.load_run(run)[0].eval.steps
+    steps = runner.load_run(run)[1].cfg.eval.steps
     for row in rows.values():
         assert 0.0 <= row["success_at_end"] <= row["ever_inserted"] <= 1.0
         curve = row["inserted_by_step"]  # what figures/insertion_success.png draws
@@ -58,56 +43,39 @@ def test_train_writes_a_complete_peg_run_folder(peg_run):
         assert max(curve) <= row["ever_inserted"]
     report = (run / "report.md").read_text()
     assert "| full |" in report and "| ppo-latent-full |" in report
-    drawn = [f"figures/{path.name}" for path in (run / "figures").glob("*.png")]
-    assert len(drawn) == 3 and all(f"]({name})" in report for name in drawn), drawn
-    stages = {json.loads(line).get("stage") for line in open(run / "metrics.jsonl")}
-    assert {"collect", "ppo", "eval"} <= stages
-
-
-def test_a_second_run_on_the_folder_reuses_every_stage(peg_run, capsys):
-    run, argv = peg_run
-    capsys.readouterr()
-    assert train_cli.main(argv) == 0
-    out = capsys.readouterr().out
-    for line in (
-        "[collect] skipped: every representation is trained",
-        "[pretrain] reusing",
-        "[ppo] reusing",
-        "[eval] reusing",
-    ):
-        assert line in out
-    assert (run / peg_pipeline.DATASET_SUMMARY).read_text() in out  # the first run's summary
+    assert "Insertion success" in report and "figures/full.png" in report
 
 
 def test_a_run_resumes_without_its_dataset_once_the_representations_are_trained(
     peg_run, tmp_path, capsys
 ):
-    """The shards are not read again (nor needed) after pretraining; without the saved summary
-    (a folder from before it was saved) the dataset is collected again, as before."""
+    """The shards are not read again (nor needed) after pretraining, also in a folder without
+    stage markers (written before them) that has the dataset's summary; without the summary
+    too the dataset is collected again."""
     run, _ = peg_run
     copy = tmp_path / "run"
-    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("data"))
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("data", "stages"))
     (copy / "report.md").unlink()
     argv = ["--preset", "cpu-smoke", "--config.task=peg", f"--config.run_dir={copy}"]
     capsys.readouterr()
     assert train_cli.main(argv) == 0
     out = capsys.readouterr().out
-    assert "[collect] skipped" in out and "[eval] reusing" in out
+    assert "[collect] skipped: every representation is trained" in out
+    assert (run / peg.DATASET_SUMMARY).read_text() in out  # the first run's summary
     assert not (copy / "data").exists()
     assert "| ppo-latent-full |" in (copy / "report.md").read_text()
-    (copy / peg_pipeline.DATASET_SUMMARY).unlink()
+    (copy / peg.DATASET_SUMMARY).unlink()
+    shutil.rmtree(copy / "stages")
     assert train_cli.main(argv) == 0
     assert "[collect] skipped" not in capsys.readouterr().out
     assert (copy / "data" / "peg" / "shard-00001.npz").exists()
-    assert (copy / peg_pipeline.DATASET_SUMMARY).read_text() == (
-        run / peg_pipeline.DATASET_SUMMARY
-    ).read_text()
+    assert (copy / peg.DATASET_SUMMARY).read_text() == (run / peg.DATASET_SUMMARY).read_text()
 
 
 def test_an_interrupted_collection_resumes_at_its_missing_shard(peg_run, tmp_path):
     """A lost shard is collected again, bit for bit; the others are read back."""
     run, _ = peg_run
-    cfg = pipeline.load_run(run)[0]
+    cfg = runner.load_run(run)[1].cfg
     shards = run / "data" / "peg"
     kept = tmp_path / "shards"
     kept.mkdir()
@@ -124,9 +92,9 @@ def test_an_interrupted_collection_resumes_at_its_missing_shard(peg_run, tmp_pat
 def test_the_peg_latent_is_the_frozen_representation_of_the_observation(peg_run):
     run, _ = peg_run
     checkpoint = run / "representations" / "full"
-    encode, latent = peg_pipeline.frozen_encoder(checkpoint)
+    encode, latent = peg.frozen_encoder(checkpoint)
     model, params, _ = rep.load_representation(checkpoint)
-    cfg = pipeline.load_run(run)[0]
+    cfg = runner.load_run(run)[1].cfg
     obs = jax.jit(PegInsertion(cfg.env).reset)(jax.random.PRNGKey(1)).obs
     z = jax.jit(encode)(obs)
     assert z.shape == (latent,)
@@ -143,20 +111,11 @@ def test_the_peg_latent_is_the_frozen_representation_of_the_observation(peg_run)
 
 
 def test_privileged_ppo_trains_in_an_env_that_renders_nothing():
-    cfg = pipeline.make_config("cpu-smoke", ["task=peg"])
-    env = peg_pipeline.policy_env(cfg, "ppo-privileged", {})
+    cfg = runner.make_config("cpu-smoke", ["task=peg"])
+    env = peg.TASK.policy_env(cfg, "ppo-privileged", {})
     obs = jax.eval_shape(env.env.reset, jax.random.PRNGKey(0)).obs
     assert not any(k.startswith("pixels/") for k in obs)
     assert env.observation_size == {"state": obs["privileged_state"].shape}
-
-
-def test_eval_scores_a_peg_run_and_writes_a_gif(peg_run, capsys):
-    run, _ = peg_run
-    assert eval_cli.main([str(run), "--runs", "2", "--steps", "10", "--gif-steps", "3"]) == 0
-    out = capsys.readouterr().out
-    assert "heuristic" in out and "ppo-latent-full" in out and "Insertion success" in out
-    assert (run / "figures" / "rollout-ppo-latent-full.gif").exists()
-    assert "(figures/rollout-ppo-latent-full.gif)" in (run / "report.md").read_text()
 
 
 @pytest.mark.parametrize(
@@ -172,43 +131,43 @@ def test_eval_scores_a_peg_run_and_writes_a_gif(peg_run, capsys):
 )
 def test_bad_peg_configs_are_refused_before_anything_runs(override, message):
     with pytest.raises(ValueError, match=message):
-        pipeline.make_config("cpu-smoke", ["task=peg", override])
+        runner.make_config("cpu-smoke", ["task=peg", override])
 
 
-def test_the_cli_refuses_group_only_options_for_peg(capsys):
+def test_the_cli_refuses_models_the_peg_run_does_not_train(capsys):
     assert train_cli.main(["--config.task=peg", "--models", "vae1"]) == 2
-    assert "peg task has none" in capsys.readouterr().err
+    assert "models ['vae1'] are not among this run's representations" in capsys.readouterr().err
     assert train_cli.main(["--config.task=walk"]) == 2
-    assert "task must be one of" in capsys.readouterr().err
+    assert "unknown task 'walk'" in capsys.readouterr().err
 
 
 def test_only_the_privileged_policy_takes_privileged_num_minibatches():
-    cfg = pipeline.make_config("gpu", ["task=peg", "representations=full,no_vision"])
-    configs = {n: peg_pipeline.policy_ppo_config(cfg, n) for n in peg_pipeline.policy_names(cfg)}
+    cfg = runner.make_config("gpu", ["task=peg", "representations=full,no_vision"])
+    configs = {n: peg.policy_ppo_config(cfg, n) for n in peg.policy_names(cfg)}
     assert {n: (c.observation, c.num_minibatches) for n, c in configs.items()} == {
         "ppo-latent-full": ("latent", 8),
         "ppo-latent-no_vision": ("latent", 8),
         "ppo-privileged": ("privileged", 64),
     }
-    unset = pipeline.make_config("quick", ["task=peg"])
-    assert peg_pipeline.policy_ppo_config(unset, "ppo-privileged").num_minibatches == 4
+    unset = runner.make_config("quick", ["task=peg"])
+    assert peg.policy_ppo_config(unset, "ppo-privileged").num_minibatches == 4
     # Its batch must tile the envs too, checked before anything runs.
     with pytest.raises(ValueError, match="ppo.num_envs .* privileged_num_minibatches=3"):
-        pipeline.make_config(
+        runner.make_config(
             "cpu-smoke", ["task=peg", "policies=latent,privileged", "ppo.num_envs=8",
                           "privileged_num_minibatches=3"]
         )  # fmt: skip
 
 
 def test_every_peg_preset_is_valid():
-    for name in peg_pipeline.PRESETS:
-        cfg = pipeline.make_config(name, ["task=peg"])
+    for name in peg.PRESETS:
+        cfg = runner.make_config(name, ["task=peg"])
         assert cfg.preset == name and cfg.task == "peg"
 
 
 def test_the_ablations_change_only_what_they_name():
-    cfg = pipeline.make_config("cpu-smoke", ["task=peg"])
-    full = peg_pipeline.representation_config(cfg, "full")
+    cfg = runner.make_config("cpu-smoke", ["task=peg"])
+    full = peg.representation_config(cfg, "full")
     expected = {
         "no_haptics": {"model.modalities": ("rgb", "depth", "proprio")},
         "no_vision": {"model.modalities": ("ft", "proprio")},
@@ -220,12 +179,10 @@ def test_the_ablations_change_only_what_they_name():
         "reward": {"model.reward_head": True},
         "episode_contrast": {"model.episode_contrast": True},
     }
-    assert (
-        set(expected) | {"full"} == set(peg_pipeline.ABLATIONS) == set(peg_pipeline.PAPER_SUCCESS)
-    )
+    assert set(expected) | {"full"} == set(peg.ABLATIONS) == set(peg.PAPER_SUCCESS)
     flat_full = config_lib.to_dict(full)
     for name, changes in expected.items():
-        flat = config_lib.to_dict(peg_pipeline.representation_config(cfg, name))
+        flat = config_lib.to_dict(peg.representation_config(cfg, name))
         differing = {
             f"{group}.{key}"
             for group in ("model", "weights")
@@ -239,13 +196,13 @@ def test_the_ablations_change_only_what_they_name():
 
 
 # The ids are not the bare preset names: a test keyword "gpu" marks a GPU-only test (conftest).
-@pytest.mark.parametrize("preset", list(peg_pipeline.PRESETS), ids=lambda p: f"preset-{p}")
+@pytest.mark.parametrize("preset", list(peg.PRESETS), ids=lambda p: f"preset-{p}")
 def test_every_ablation_is_a_valid_model_in_every_preset(preset):
     # e.g. the gpu preset's pairing head reads the experts' disagreement, which the
     # deterministic ablation (no experts) must drop.
-    cfg = pipeline.make_config(preset, ["task=peg"])
-    for name in peg_pipeline.ABLATIONS:
-        peg_pipeline.representation_config(cfg, name).validate()
+    cfg = runner.make_config(preset, ["task=peg"])
+    for name in peg.ABLATIONS:
+        peg.representation_config(cfg, name).validate()
 
 
 def test_the_report_shows_reconstruction_errors_and_the_paper_beside_each_policy():
@@ -276,7 +233,7 @@ def test_the_report_shows_reconstruction_errors_and_the_paper_beside_each_policy
     ]
     rate = {"success_at_end": 0.5, "ever_inserted": 0.75, "median_first_success_step": 12.0}
     rows = [{"policy": p, **rate} for p in ("heuristic", "ppo-latent-reconstruction")]
-    text = peg_pipeline.markdown_tables(rep_rows, rows, peg_pipeline.PegEvalConfig())
+    text = peg.representation_table(rep_rows) + peg.success_table(rows, peg.PegEvalConfig())
     assert "| full | 3 | 0.900 (0.954) | - | - | - | - | 7.8 / 10.0 / 1.7 / 9.5 | - | 10 |" in text
     assert "| reconstruction | 1 | - | - | - | - | - | - | rgb 0.0123, ft 0.5000 | 5 |" in text
     assert "| heuristic | 50.0% | 75.0% | 12 | - |" in text
@@ -303,14 +260,12 @@ def test_a_checkpoint_loads_without_the_finished_policy_folder(peg_run):
     """A run stopped before PPO saved policy/ (killed at a time limit, say) still has its
     checkpoints: rebuilt from the run's config, each acts exactly as through the saved folder."""
     run, _ = peg_run
-    cfg, representations, policies = peg_pipeline.load_run(run)
-    name = "ppo-latent-full"
-    env = peg_pipeline.policy_env(cfg, name, representations)
+    _, loaded, representations, policies = runner.load_run(run)
+    cfg, name = loaded.cfg, "ppo-latent-full"
+    env = peg.TASK.policy_env(cfg, name, representations)
     _, path = ppo.checkpoints(run / "ppo" / name)[-1]
-    saved, saved_params = ppo.load_policy(policies[name], checkpoint=path)
-    rebuilt, params = ppo.load_checkpoint_policy(
-        path, peg_pipeline.policy_ppo_config(cfg, name), env
-    )
+    saved, saved_params = ppo.load_policy(ppo.policy_folder(policies[name]), checkpoint=path)
+    rebuilt, params = ppo.load_checkpoint_policy(path, peg.policy_ppo_config(cfg, name), env)
     for a, b in zip(jax.tree.leaves(saved_params), jax.tree.leaves(params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     rng = np.random.default_rng(0)
