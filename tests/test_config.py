@@ -6,12 +6,13 @@ import pytest
 
 from envs.group_orientation import GroupConfig
 from mvt_jax import config as config_lib
-from mvt_jax import pipeline
+from mvt_jax import runner
+from mvt_jax.tasks import group
 
 
 def test_overrides_parse_each_field_type():
     cfg = config_lib.apply_overrides(
-        pipeline.TrainConfig(),
+        group.GroupTrainConfig(),
         [
             "env.num_people=6",  # int
             "env.bonus=0.25",  # float
@@ -32,7 +33,7 @@ def test_overrides_parse_each_field_type():
     assert cfg.env.conversation.talk_mean == 5.0
     assert cfg.data.heading_reset_probs == (0.1, 0.2, 0.9)
     assert cfg.run_dir == "/tmp/x"
-    assert pipeline.TrainConfig().env.num_people == 4  # the original is untouched (frozen)
+    assert group.GroupTrainConfig().env.num_people == 4  # the original is untouched (frozen)
 
 
 @pytest.mark.parametrize(
@@ -50,16 +51,17 @@ def test_overrides_parse_each_field_type():
         ("env=3", "is a group"),
         ("env.num_people", "key=value"),
         ("seed.x=1", "no sub-field"),
+        ("ppo.encoder=vae1", "unknown config field 'ppo.encoder'"),  # moved to `encoder`
     ],
 )
 def test_bad_overrides_raise_clear_errors(override, match):
     with pytest.raises(ValueError, match=match):
-        config_lib.apply_overrides(pipeline.TrainConfig(), [override])
+        config_lib.apply_overrides(group.GroupTrainConfig(), [override])
 
 
 def test_json_round_trip():
-    cfg = pipeline.make_config("cpu-smoke", ["data.heading_reset_probs=0.5"])
-    again = config_lib.from_dict(pipeline.TrainConfig, config_lib.to_dict(cfg))
+    cfg = runner.make_config("cpu-smoke", ["data.heading_reset_probs=0.5"])
+    again = config_lib.from_dict(group.GroupTrainConfig, config_lib.to_dict(cfg))
     assert again == cfg
     assert hash(again) == hash(cfg)  # hashable: usable as a static jit argument
 
@@ -74,28 +76,34 @@ def test_json_round_trip():
         ("study.kl_warmup_epochs=-1", "kl_warmup_epochs"),
         ("env.conversation.talk_mean=0.5", "talk_mean"),
         ("data.num_runs=0", "num_runs"),
-        ("task=walk", "task must be one of"),
+        ("task=walk", r"unknown task 'walk'; choose one of \['group', 'peg'"),
         ("policies=latent,rgb", "policies"),
         ("ppo.num_envs=0", "num_envs"),
         ("ppo.num_envs=48", "multiple of ppo.num_envs"),
-        ("ppo.encoder=cnn", "ppo.encoder"),
+        ("encoder=cnn", "encoder='cnn' must be a VAE of study.models"),
+        ("encoder=vae2", "encoder='vae2' must be a VAE of study.models"),  # not trained
     ],
 )
 def test_make_config_validates_before_anything_runs(override, match):
     with pytest.raises(ValueError, match=match):
-        pipeline.make_config("quick", [override])
+        runner.make_config("quick", [override])
 
 
 def test_presets_are_valid_and_distinct():
-    configs = {name: pipeline.make_config(name) for name in pipeline.PRESETS}
+    configs = {name: runner.make_config(name) for name in group.PRESETS}
     assert configs["cpu-smoke"].env.image_size < GroupConfig().image_size
     assert configs["paper"].data.num_runs == 100 and configs["paper"].data.steps_per_run == 64
     assert configs["paper"].study.models == ("vae1", "vae2", "vae3", "cnn")
     assert configs["quick"].policies == ("latent",)  # the default trains PPO on the latent
     assert configs["gpu"].policies == ("latent",) and configs["gpu"].ppo.num_envs == 4096
     assert set(configs["paper"].policies) == {"latent", "privileged", "pixels"}
-    with pytest.raises(ValueError, match="unknown preset"):
-        pipeline.make_config("huge")
+    assert runner.make_config().preset == "quick"  # the group task's default
+    assert all(type(c) is group.GroupTrainConfig for c in configs.values())
+    assert runner.make_config("cpu-smoke", ["task=peg"]).task == "peg"  # task= picks the task
+    with pytest.raises(
+        ValueError, match=r"unknown preset 'huge' for task 'group'; choose one of \["
+    ):
+        runner.make_config("huge")
 
 
 def test_a_saved_config_is_compared_as_it_would_be_saved_today():

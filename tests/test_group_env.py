@@ -21,6 +21,7 @@ from envs.group_orientation import (
 )
 from mvt_jax import evaluate
 from mvt_jax.render import raster2d
+from mvt_jax.tasks import group
 
 
 def test_reset_and_step_shapes_dtypes_under_vmap(group_states):
@@ -128,8 +129,8 @@ def test_speaker_is_drawn_where_it_stands(group_env, group_states):
 def test_perfect_policy_near_maximum_and_3x_random(group_env):
     runs, steps = 4, 100
     policies = {
-        "perfect": evaluate.perfect_policy(SMALL_GROUP),
-        "random": evaluate.uniform_random_policy(SMALL_GROUP),
+        "perfect": group.perfect_policy(SMALL_GROUP),
+        "random": group.uniform_random_policy(SMALL_GROUP),
     }
     cfg = evaluate.EvalConfig(runs=runs, steps=steps)
     returns = evaluate.score_policies(group_env, policies, cfg, seed=1)

@@ -14,10 +14,12 @@ import numpy as np
 import optax
 import pytest
 
-from mvt_jax import epoch_checkpoint, evaluate, files, group_study, losses, pretrain, viz
+from mvt_jax import epoch_checkpoint, evaluate, files, losses, pretrain
 from mvt_jax.epoch_checkpoint import EpochCheckpoint
+from mvt_jax.images import to_float_images
 from mvt_jax.models.cnn import CNNPolicy, ConvConfig
 from mvt_jax.models.conv_vae import VAE, VAEConfig, depth_to_space
+from mvt_jax.tasks import group_figures, group_study
 
 SIZE = 32
 CFG = group_study.StudyConfig(epochs=3, image_epochs=2, batch_size=8, learning_rate=1e-3)
@@ -41,6 +43,14 @@ def tiny_data():
     return arrays, data
 
 
+def _batch_terms(model, *args):
+    """group_study.terms_fn(model, *args) as pretrain takes it: on an image_batch."""
+    terms = group_study.terms_fn(model, *args)
+    return lambda params, batch, rng, train: terms(
+        params, batch["images"], batch["targets"], rng, train
+    )
+
+
 def _train(name, data, phases=None, params=None, study=CFG, **fit_args):
     """Trains model `name` of `study` on 24 of the tiny samples (validating on 8) from params or
     an init (fit_args: pretrain.fit's checkpoint, log ...)."""
@@ -49,7 +59,7 @@ def _train(name, data, phases=None, params=None, study=CFG, **fit_args):
         params = group_study.init_params(model, (SIZE, SIZE), 0)
     trained, history = pretrain.fit(
         params,
-        group_study.terms_fn(model),
+        _batch_terms(model),
         phases or group_study.phases(name, study),
         data,
         np.arange(24),
@@ -135,7 +145,7 @@ def test_a_few_steps_lower_the_loss(tiny_data):
 def test_the_joint_vae_learns_the_action_from_its_mean_latent(tiny_data):
     """vae1's training loss decodes a sampled z, too noisy to fall in 3 epochs of 24 samples
     (it rose on init seeds 0 and 5); with this test's settings the held-out action loss of the
-    mean latent fell at each of the 3 epochs on seeds 0-5, by 6-15% (RESULTS.md, session 38)."""
+    mean latent fell at each of the 3 epochs on seeds 0-5, by 6-15% (RESULTS.md, 2026-12-21)."""
     _, data = tiny_data
     learning = group_study.phases("vae1", dataclasses.replace(CFG, kl_weight=1e-4))
     _, _, _, history = _train("vae1", data, learning)
@@ -153,8 +163,8 @@ def test_the_augmentation_transforms_each_training_batch(tiny_data):
     one_epoch = group_study.phases("cnn", study)
     _, _, plain, _ = _train("cnn", data, one_epoch, study=study)
 
-    def negate_labels(images, targets, rng):
-        return images, -targets
+    def negate_labels(batch, rng):
+        return {**batch, "targets": -batch["targets"]}
 
     _, _, negated, _ = _train("cnn", data, one_epoch, study=study, augment=negate_labels)
     flipped = {**data, "targets": -data["targets"]}
@@ -184,19 +194,19 @@ def test_train_epoch_is_traced_once(tiny_data):
     _, data = tiny_data
     model = group_study.build_model("cnn", CFG, (SIZE, SIZE))
     params = group_study.init_params(model, (SIZE, SIZE), 0)
-    loss = pretrain.make_loss(group_study.terms_fn(model), {"action": 1.0}, 0.0, losses.l2_penalty)
+    loss = pretrain.make_loss(_batch_terms(model), {"action": 1.0}, 0.0, losses.l2_penalty)
     optimizer = pretrain.make_optimizer(params, 1e-3, None)
     for scan in (True, False):
         chex.clear_trace_counter()  # chex counts by function, and both forms share make_step's
         step = chex.assert_max_traces(pretrain.make_step(loss, optimizer), n=1)
-        epoch = pretrain.make_epoch(loss, optimizer, scan=scan, step=step)
+        epoch = pretrain.make_epoch(step, scan=scan)
         state = pretrain.TrainState(
             params, optimizer.init(params), jnp.zeros((), jnp.int32), jax.random.PRNGKey(0)
         )
         rng = np.random.default_rng(0)
         for _ in range(3):
             batches = pretrain.shuffled_batches(rng, np.arange(32), 8)
-            state, metrics = epoch(state, data["images"], data["targets"], batches)
+            state, metrics = epoch(state, data, batches)
         assert int(state.step) == 12, scan
         assert np.isfinite(float(metrics["loss/total"])), scan
 
@@ -208,16 +218,14 @@ def test_a_micro_batched_step_is_the_whole_batch_step(tiny_data):
     cfg = dataclasses.replace(CFG, cnn=dataclasses.replace(CFG.cnn, dropout=0.0))
     model = group_study.build_model("cnn", cfg, (SIZE, SIZE))
     params = group_study.init_params(model, (SIZE, SIZE), 0)
-    loss = pretrain.make_loss(group_study.terms_fn(model), {"action": 1.0}, 1e-3, losses.l2_penalty)
+    loss = pretrain.make_loss(_batch_terms(model), {"action": 1.0}, 1e-3, losses.l2_penalty)
     optimizer = optax.sgd(0.1)  # Adam's first step is sign-like: it would hide a scaled gradient
     state = pretrain.TrainState(
         params, optimizer.init(params), jnp.zeros((), jnp.int32), jax.random.PRNGKey(0)
     )
     index = jnp.arange(8, dtype=jnp.int32)
     results = [
-        jax.jit(pretrain.make_step(loss, optimizer, micro_batch=m))(
-            state, data["images"], data["targets"], index
-        )
+        jax.jit(pretrain.make_step(loss, optimizer, micro_batch=m))(state, data, index)
         for m in (0, 4, 2)
     ]
     assert [pretrain.micro_batches(8, m) for m in (0, 4, 2)] == [1, 2, 4]
@@ -233,14 +241,14 @@ def test_a_micro_batched_step_is_the_whole_batch_step(tiny_data):
 
 def test_kl_warmup_ramps_the_weight_from_zero():
     """A warmed-up term weighs weight * min(1, step / steps); the others weigh their value."""
-    terms = lambda params, images, targets, rng, train: {
+    terms = lambda params, batch, rng, train: {
         "kl": jnp.full(4, 2.0),
         "image": jnp.full(4, 3.0),
     }
     loss = pretrain.make_loss(
         terms, {"kl": 0.5, "image": 1.0}, 0.0, lambda p: jnp.zeros(()), {"kl": 10}
     )
-    total = lambda step: float(loss(None, None, None, None, step)[0])
+    total = lambda step: float(loss(None, None, None, step)[0])
     assert total(jnp.int32(0)) == pytest.approx(3.0)  # KL off at the start
     assert total(jnp.int32(5)) == pytest.approx(3.0 + 0.5 * 0.5 * 2.0)
     assert total(jnp.int32(40)) == pytest.approx(4.0)  # full weight after the ramp
@@ -286,7 +294,7 @@ def test_checkpoint_round_trip_gives_identical_predictions(tiny_data, tmp_path):
         group_study.save_checkpoint(tmp_path / name, name, CFG, (SIZE, SIZE), trained, {})
         loaded_name, loaded_model, loaded, _ = group_study.load_checkpoint(tmp_path / name)
         assert loaded_name == name
-        images = pretrain.to_float_images(data["images"][:8])
+        images = to_float_images(data["images"][:8])
         np.testing.assert_array_equal(
             group_study.predict_actions(model, trained, images),
             group_study.predict_actions(loaded_model, loaded, images),
@@ -418,9 +426,7 @@ def test_validation_is_the_same_as_a_scan_and_as_a_loop(tiny_data):
     params = group_study.init_params(model, (SIZE, SIZE), 0)
     batches, mask = pretrain.padded_batches(np.arange(20), 8)  # 3 batches, the last padded
     results = [
-        pretrain.make_validate(group_study.terms_fn(model), scan=scan)(
-            params, data["images"], data["targets"], batches, mask
-        )
+        pretrain.make_validate(_batch_terms(model), scan=scan)(params, data, batches, mask)
         for scan in (True, False)
     ]
     for key in results[0]:
@@ -447,6 +453,10 @@ def test_dihedral_augmentation_is_exact_for_the_centred_view(group_env):
             assert labels[i] == -angles[i]
             kinds.add("mirror")
     assert kinds == {"turn", "mirror"}
+    # study.augment=dihedral hands pretrain.fit the same transform on its image batches.
+    batch = group_study.dihedral_batch({"images": images, "targets": angles}, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(batch["images"], out)
+    np.testing.assert_array_equal(batch["targets"], labels)
 
     world = jax.jit(group_env.reset)(jax.random.PRNGKey(4)).pipeline_state
     data, talk = world.data, world.conversation
@@ -480,7 +490,7 @@ def test_the_log_variance_bias_starts_where_the_config_puts_it():
 def test_the_latent_traversal_walks_each_dimension_around_the_data_mean():
     """Row d sweeps z_d over mean +- 2 sd of the latents; the other dimensions stay at the mean."""
     latents = np.array([[0.0, 10.0], [2.0, 14.0]])  # mean (1, 12), sd (1, 2)
-    grid, offsets = viz.traversal_grid(latents, sds=2.0, steps=5)
+    grid, offsets = group_figures.traversal_grid(latents, sds=2.0, steps=5)
     np.testing.assert_allclose(offsets, [-2, -1, 0, 1, 2])
     assert grid.shape == (2, 5, 2)
     np.testing.assert_allclose(grid[0, :, 0], [-1, 0, 1, 2, 3])
@@ -489,28 +499,33 @@ def test_the_latent_traversal_walks_each_dimension_around_the_data_mean():
     np.testing.assert_allclose(grid[1, :, 0], 1)
 
 
+@pytest.mark.parametrize("killed_at", ["history.json", "model.json"])
 def test_a_crash_before_the_checkpoint_is_complete_leaves_the_model_to_train_again(
-    tiny_data, tmp_path, monkeypatch
+    tiny_data, tmp_path, monkeypatch, killed_at
 ):
-    """model.json, what marks a checkpoint finished, is written last: a run killed while it
-    writes the loss history must train that model again, not count it done without a history
-    (the loss figures and a resumed vae2/vae3 read it)."""
+    """The finished marker (files.mark_finished) is written last, after the loss history and
+    model.json: a run killed while it writes either must train that model again, not count it
+    done without them (the loss figures and a resumed vae2/vae3 read the history,
+    load_checkpoint model.json)."""
     arrays, _ = tiny_data
     cfg = dataclasses.replace(CFG, models=("cnn",), epochs=1)
     write_json = files.write_json
 
-    def killed_at_the_history(path, value, indent=2):
-        if Path(path).name == "history.json":
+    def killed_while_writing(path, value, indent=2):
+        if Path(path).name == killed_at:
             raise KeyboardInterrupt
         write_json(path, value, indent)
 
-    monkeypatch.setattr(files, "write_json", killed_at_the_history)
+    monkeypatch.setattr(files, "write_json", killed_while_writing)
     with pytest.raises(KeyboardInterrupt):
         group_study.train_models(arrays, cfg, tmp_path, seed=0)
+    assert not files.is_finished(tmp_path / "cnn")
     assert group_study.existing_checkpoints(tmp_path, cfg.models) == {}
     monkeypatch.undo()
     assert list(group_study.train_models(arrays, cfg, tmp_path, seed=0)) == ["cnn"]
+    assert files.is_finished(tmp_path / "cnn")
     assert json.loads((tmp_path / "cnn" / "history.json").read_text())[0]["epoch"] >= 0
+    assert json.loads((tmp_path / "cnn" / "model.json").read_text())["model"] == "cnn"
 
 
 def test_a_fit_killed_between_epochs_resumes_to_the_params_of_one_never_killed(tiny_data, tmp_path):

@@ -142,8 +142,8 @@ def test_kl_is_zero_at_the_prior_and_hand_computed_elsewhere():
 def test_a_modality_switched_off_gets_no_gradient(peg_data, ablation, removed):
     """The loss's gradient with respect to each input: nonzero for every modality of the full
     model, exactly zero for the ones an ablation switches off (and nonzero for the rest)."""
-    from mvt_jax.peg_pipeline import ABLATIONS
-    from mvt_jax.peg_representation import RepresentationConfig
+    from mvt_jax.tasks.peg import ABLATIONS
+    from mvt_jax.tasks.peg_representation import RepresentationConfig
 
     batch = jax.tree.map(jnp.asarray, batch_of(peg_data, np.arange(4)))
     inputs = ("rgb", "depth", "ft", "proprio")
@@ -230,7 +230,7 @@ def test_validation_scores_the_added_heads_over_padded_batches(peg_data):
     per-sample errors of one forward pass over all of them."""
     from mvt_jax.data.peg import BATCH_KEYS, INDEX_KEYS
     from mvt_jax.models.multimodal import insertion_errors, scene_depth_errors
-    from mvt_jax.peg_representation import make_evaluate, validation_metrics
+    from mvt_jax.tasks.peg_representation import make_evaluate, validation_metrics
 
     cfg = MultimodalConfig(
         scene_depth_size=16, insertion_head=True, reward_head=True, episode_contrast=True
@@ -374,45 +374,63 @@ def test_reconstruction_baseline_decodes_its_inputs_and_learns(peg_data):
 
 @pytest.fixture(scope="module")
 def trained(peg_data, tmp_path_factory):
-    """(config, params, history, log records, folder, loss traces so far at each log record)
-    of 2 epochs on the small batch."""
-    from mvt_jax import peg_representation
+    """(config, params, history, log records, folder, traces so far at each log record) of 2
+    epochs on the small batch; the traces are those of the training step's terms
+    (representation_terms, through pretrain.fit) and of the validation loss
+    (representation_loss), as {"terms": n, "loss": n}."""
+    from mvt_jax.tasks import peg_representation
 
-    loss_traces, traces_at_record = [], []
+    traces, traces_at_record = {"terms": 0, "loss": 0}, []
+    plain_terms = peg_representation.representation_terms
     plain_loss = peg_representation.representation_loss
 
-    def counting_loss(model, weights):  # counts the loss's traces (train step, validation)
-        loss = plain_loss(model, weights)
-        return lambda *args: loss_traces.append(1) or loss(*args)
+    def counting(name, make):  # counts the traces of what make(...) returns
+        def counted(*made):
+            fn = make(*made)
+
+            def traced(*args):
+                traces[name] += 1
+                return fn(*args)
+
+            return traced
+
+        return counted
 
     def log(record):
         records.append(record)
-        traces_at_record.append(len(loss_traces))
+        traces_at_record.append(dict(traces))
 
     cfg = peg_representation.RepresentationConfig(batch_size=8, epochs=2, learning_rate=1e-3)
     records, folder = [], tmp_path_factory.mktemp("rep")
-    peg_representation.representation_loss = counting_loss
+    peg_representation.representation_terms = counting("terms", plain_terms)
+    peg_representation.representation_loss = counting("loss", plain_loss)
     try:
         params, history = peg_representation.train(peg_data, cfg, folder, log=log)
     finally:
+        peg_representation.representation_terms = plain_terms
         peg_representation.representation_loss = plain_loss
     return cfg, params, history, records, folder, traces_at_record
 
 
 def test_training_traces_its_step_and_validation_once(trained):
-    """The second epoch compiles nothing new: the loss was traced as often after it as after
-    the first (once for the train step, once for validation)."""
+    """The second epoch compiles nothing new: the training step's terms and the validation loss
+    were traced as often after it as after the first (each at least once)."""
     *_, traces_at_record = trained
     first, second = traces_at_record[:2]
-    assert first >= 2 and second == first
+    assert first["terms"] >= 1 and first["loss"] >= 1, first
+    assert second == first
 
 
 def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, trained):
     from envs.peg_insertion import PROPRIO_POSE
-    from mvt_jax.peg_representation import auroc, load_representation
+    from mvt_jax.tasks.peg_representation import auroc, load_representation, loss_weights
 
-    _, params, history, records, folder, _ = trained
+    cfg, params, history, records, folder, _ = trained
     assert len(history) == 2 and records[:2] == history
+    assert [(r["phase"], r["phase_index"], r["epoch"]) for r in history] == [
+        ("representation", 0, 0),
+        ("representation", 0, 1),
+    ]
     probe = records[2]  # after training: the hole probe of the kept params, also in model.json
     for name in ("latent", "proprio_only", "depth_pixels", "mean"):
         assert np.isfinite(probe[f"probe/hole_offset_mm/{name}"]), name
@@ -425,9 +443,20 @@ def test_training_scores_held_out_episodes_and_keeps_the_best(peg_data, trained)
         "val/flow_epe",
         "val/flow_epe_zero_baseline",
         "train/loss/flow",
+        "train/loss/l2",
+        "train/loss/total",
         "samples_per_s",
     ):
         assert np.isfinite(last[key]), key
+    # The training metrics are pretrain.fit's: each term's mean, the regulariser (none here) and
+    # the weighted total, which is representation_loss's weighing of the same terms.
+    terms = {"contact", "paired", "unpaired", "ee", "flow", "flow_mask", "kl"}
+    train_keys = {k for k in last if k.startswith("train/")}
+    assert train_keys == {f"train/loss/{t}" for t in terms} | {"train/loss/l2", "train/loss/total"}
+    assert last["train/loss/l2"] == 0.0
+    weights = loss_weights(cfg)
+    total = sum(weights[t] * last[f"train/loss/{t}"] for t in terms)
+    np.testing.assert_allclose(last["train/loss/total"], total, rtol=1e-5)
     assert last["val/flow_epe_zero_baseline"] > 0
     # the hold-pose peer, by hand: the pose in proprio now against the label one step later
     val = peg_data["val_index"]
@@ -445,7 +474,7 @@ def test_a_training_killed_between_epochs_resumes_to_the_params_of_one_never_kil
     peg_data, trained, tmp_path
 ):
     from mvt_jax.epoch_checkpoint import EpochCheckpoint
-    from mvt_jax.peg_representation import train
+    from mvt_jax.tasks.peg_representation import train
 
     cfg, expected, expected_history, *_ = trained
 
@@ -473,64 +502,8 @@ def test_a_training_killed_between_epochs_resumes_to_the_params_of_one_never_kil
     assert untimed(history) == untimed(expected_history)
 
 
-def test_the_standalone_command_resumes_a_killed_training_and_discards_other_settings(
-    peg_data, trained, tmp_path, monkeypatch, capsys
-):
-    """python -m mvt_jax.peg_representation, killed at epoch 1 and run again: it resumes to the
-    params of the fixture's uninterrupted training; with other settings it starts afresh."""
-    from mvt_jax import files
-    from mvt_jax import peg_representation as rep
-
-    cfg, expected, *_ = trained
-    monkeypatch.setattr(rep, "collect", lambda env, data_cfg, seed: peg_data)
-    every_epoch = rep.EpochCheckpoint.of_model
-    monkeypatch.setattr(
-        rep.EpochCheckpoint, "of_model", lambda folder: every_epoch(folder, every_s=0.0)
-    )
-    argv = [
-        f"--config.folder={tmp_path / 'run'}",
-        f"--config.representation.batch_size={cfg.batch_size}",
-        f"--config.representation.epochs={cfg.epochs}",
-        f"--config.representation.learning_rate={cfg.learning_rate}",
-    ]
-    append = files.append_jsonl
-
-    def killed_at_epoch_1(path, record):
-        if record.get("epoch") == 1:
-            raise KeyboardInterrupt
-        append(path, record)
-
-    monkeypatch.setattr(files, "append_jsonl", killed_at_epoch_1)
-    with pytest.raises(KeyboardInterrupt):
-        rep.main(argv)
-    partial = tmp_path / "run" / "checkpoint" / "partial.msgpack"
-    assert partial.exists()
-    monkeypatch.setattr(files, "append_jsonl", append)
-    assert rep.main(argv) == 0
-    assert "resuming the training saved in" in capsys.readouterr().out
-    assert not partial.exists()
-    params = rep.load_representation(tmp_path / "run" / "checkpoint")[1]
-    jax.tree.map(np.testing.assert_array_equal, params, expected)
-    # A save left by other settings is not resumed.
-    monkeypatch.setattr(files, "append_jsonl", killed_at_epoch_1)
-    with pytest.raises(KeyboardInterrupt):
-        rep.main(argv)
-    monkeypatch.setattr(files, "append_jsonl", append)
-
-    class Decided(Exception):
-        pass
-
-    def stop(*args):  # once it has decided what to do with the save, before training
-        raise Decided
-
-    monkeypatch.setattr(rep, "train", stop)
-    with pytest.raises(Decided):
-        rep.main([*argv, "--config.representation.seed=1"])
-    assert "discarding" in capsys.readouterr().out and not partial.exists()
-
-
 def test_ridge_probe_recovers_a_linear_target_and_scores_the_mean_baseline():
-    from mvt_jax.peg_representation import ridge_probe
+    from mvt_jax.tasks.peg_representation import ridge_probe
 
     rng = np.random.default_rng(0)
     z = rng.normal(size=(400, 6))
@@ -593,7 +566,7 @@ def test_hdf5_loader_reads_the_original_layout_exactly(tmp_path):
     assert np.isfinite(float(loss))
     # The recordings have no success signal and no reward: no insertion labels, no reward head.
     assert not data["insertion_mask"].any()
-    from mvt_jax.peg_representation import RepresentationConfig, train
+    from mvt_jax.tasks.peg_representation import RepresentationConfig, train
 
     with_reward = RepresentationConfig(model=MultimodalConfig(reward_head=True), batch_size=2)
     with pytest.raises(ValueError, match="reward_head needs"):
@@ -625,7 +598,7 @@ def test_hdf5_loader_reads_the_original_layout_exactly(tmp_path):
 
 
 def test_training_the_reconstruction_baseline_scores_its_input_errors(peg_data, tmp_path):
-    from mvt_jax.peg_representation import RepresentationConfig, train
+    from mvt_jax.tasks.peg_representation import RepresentationConfig, train
 
     model = MultimodalConfig(objective="reconstruction", fusion="deterministic")
     cfg = RepresentationConfig(model=model, batch_size=8, epochs=1, learning_rate=1e-3)

@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 from target_env import TINY, TargetEnv
 
-from mvt_jax import compat, evaluate, files, group_study, pretrain
-from mvt_jax.images import to_uint8
+from mvt_jax import compat, evaluate, files
+from mvt_jax.images import to_float_images, to_uint8
 from mvt_jax.models.conv_vae import VAE
 from mvt_jax.policy import ppo
-from mvt_jax.policy.observation import PolicyObservation, frozen_encoder
+from mvt_jax.policy.observation import PolicyObservation
+from mvt_jax.tasks import group_study
 
 
 def test_the_shim_replicates_along_a_device_axis():
@@ -378,14 +379,14 @@ def test_the_latent_observation_is_the_frozen_encoder_of_the_rendered_frame(grou
     model = group_study.build_model("vae1", cfg, shape)
     params = group_study.init_params(model, shape, seed=0)
     group_study.save_checkpoint(tmp_path / "vae1", "vae1", cfg, shape, params, {})
-    encode, latent = frozen_encoder(tmp_path / "vae1")
+    encode, latent = group_study.frozen_encoder(tmp_path / "vae1")
     env = PolicyObservation(group_env, "latent", encode, action_scale=np.pi)
     assert env.observation_size == {"state": (latent,)}
 
     key = jax.random.PRNGKey(3)
     raw, wrapped = jax.jit(group_env.reset)(key), jax.jit(env.reset)(key)
     assert set(wrapped.obs) == {"state"}
-    frame = pretrain.to_float_images(to_uint8(raw.obs["pixels/rgb"]))[None]
+    frame = to_float_images(to_uint8(raw.obs["pixels/rgb"]))[None]
     expected = model.apply(params, frame, method=VAE.encode)[0]
     np.testing.assert_allclose(env.observe(raw.obs)["state"], expected, rtol=1e-5, atol=1e-6)
     # reset renders the frame inside another compiled program, whose rounding may move a pixel
@@ -441,9 +442,17 @@ def test_a_finished_run_without_a_saved_policy_saves_its_last_checkpoint(trained
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / path.name).symlink_to(path)
     cfg = dataclasses.replace(TINY, num_timesteps=step)
+    assert not files.is_finished(tmp_path)
     saved = ppo.train(TargetEnv(), cfg, tmp_path, seed=0)  # nothing left to train
+    assert files.is_finished(tmp_path)  # marked once policy/ is saved: reused from now on
     obs = {"state": jnp.linspace(-1.0, 1.0, 5)[:, None]}
     key = jax.random.PRNGKey(0)
     np.testing.assert_array_equal(
         ppo.load_policy(saved)[0](obs, key), ppo.load_policy(policy_dir)[0](obs, key)
     )
+
+    class Untouched(TargetEnv):
+        def reset(self, rng):
+            raise AssertionError("a finished run must be reused, not trained again")
+
+    assert ppo.train(Untouched(), cfg, tmp_path, seed=0) == saved

@@ -11,7 +11,7 @@ import struct
 import pytest
 from target_env import TINY, TargetEnv
 
-from mvt_jax import files, pipeline, viz
+from mvt_jax import files, runner, viz
 from mvt_jax.run_folder import (
     POLICIES_FIGURE,
     close_tensorboard,
@@ -23,7 +23,7 @@ from mvt_jax.run_folder import (
 
 
 def test_a_folder_from_before_a_new_config_field_reopens_but_other_settings_do_not(tmp_path):
-    cfg = dataclasses.replace(pipeline.make_config("cpu-smoke"), run_dir=str(tmp_path / "run"))
+    cfg = dataclasses.replace(runner.make_config("cpu-smoke"), run_dir=str(tmp_path / "run"))
     path = open_run(cfg) / "config.json"
     saved = json.loads(path.read_text())
 
@@ -48,9 +48,9 @@ def test_a_folder_from_before_a_new_config_field_reopens_but_other_settings_do_n
 
 def test_a_peg_folder_reopens_with_more_representations_but_not_fewer(tmp_path):
     run = ["task=peg", f"run_dir={tmp_path / 'peg'}"]
-    first = pipeline.make_config("cpu-smoke", run + ["representations=full,no_vision"])
+    first = runner.make_config("cpu-smoke", run + ["representations=full,no_vision"])
     path = open_run(first) / "config.json"
-    more = pipeline.make_config("cpu-smoke", run + ["representations=full,no_vision,deterministic"])
+    more = runner.make_config("cpu-smoke", run + ["representations=full,no_vision,deterministic"])
     assert open_run(more) == tmp_path / "peg"  # the finished two are reused, one is added
     assert json.loads(path.read_text())["representations"] == ["full", "no_vision", "deterministic"]
     for refused in (
@@ -58,9 +58,9 @@ def test_a_peg_folder_reopens_with_more_representations_but_not_fewer(tmp_path):
         ["representations=full,deterministic,no_vision", "seed=3"],
     ):
         with pytest.raises(ValueError, match="only representations may gain entries"):
-            open_run(pipeline.make_config("cpu-smoke", run + refused))
+            open_run(runner.make_config("cpu-smoke", run + refused))
     # The group task's config names nothing growable.
-    group = dataclasses.replace(pipeline.make_config("cpu-smoke"), run_dir=str(tmp_path / "g"))
+    group = dataclasses.replace(runner.make_config("cpu-smoke"), run_dir=str(tmp_path / "g"))
     open_run(group)
     with pytest.raises(ValueError, match="same settings or choose"):
         open_run(dataclasses.replace(group, seed=3))
