@@ -3,7 +3,7 @@
 `initialize_from_env()` is called by the CLIs before any computation. It starts
 `jax.distributed` when the environment describes several processes, else does nothing:
 - JAX_COORDINATOR_ADDRESS (host:port of process 0), JAX_NUM_PROCESSES and JAX_PROCESS_ID set by
-  hand or a launcher (see the README's two-process example, which runs on one CPU machine);
+  hand or a launcher (see docs/scaling.md's two-process example, which runs on one CPU machine);
 - or a cluster JAX detects itself (Slurm, Open MPI): set MVT_JAX_DISTRIBUTED=auto.
 On CPU the cross-process collectives use gloo.
 """
