@@ -37,8 +37,8 @@ from timing import (
 )
 
 from envs.group_orientation import GroupConfig, GroupOrientation
-from mvt_jax import group_study, pipeline
-from mvt_jax.policy.observation import PolicyObservation, vae_encoder
+from mvt_jax.policy.observation import PolicyObservation
+from mvt_jax.tasks import group, group_study
 
 
 def scan_rate(step, observe, state, worlds: int, max_speed: float, steps: int, reps: int):
@@ -64,8 +64,8 @@ def latent_env(env: GroupOrientation, action_scale: float = 1.0, seed: int = 0):
     """The env as latent PPO steps it: obs['state'] = the mean of q(z | image) of the `gpu`
     preset's VAE (fresh parameters); ppo_throughput.py trains on it too."""
     shape = (env.config.image_size, env.config.image_size)
-    model = group_study.build_model("vae1", pipeline.PRESETS["gpu"]().study, shape)
-    encode = vae_encoder(model, group_study.init_params(model, shape, seed))
+    model = group_study.build_model("vae1", group.PRESETS["gpu"]().study, shape)
+    encode = group_study.vae_encoder(model, group_study.init_params(model, shape, seed))
     return PolicyObservation(env, "latent", encode, action_scale=action_scale)
 
 

@@ -5,10 +5,11 @@
 #   bash benchmarks/group_study_gpu.sh DEST VARIANT [train.py overrides...]
 #
 # 1. `train.py --stop-after collect` collects the dataset; 2. vae1+cnn in one process, and the
-# image branch then vae2 in another, while vae3 starts as soon as the shared image branch is saved;
-# 3. `train.py` again reuses everything and evaluates. The run folder is $RUNS/VARIANT; a tarball
-# of it without the dataset (re-collected bit for bit from its seed) goes to DEST, with the logs,
-# so a run cut short by a time limit can be resumed from its finished checkpoints.
+# image branch then vae2 in another, while vae3 starts as soon as the shared image branch is
+# finished (representations/image_branch/finished.json); 3. `train.py` again reuses everything
+# and evaluates. The run folder is $RUNS/VARIANT; a tarball of it without the dataset
+# (re-collected bit for bit from its seed) goes to DEST, with the logs, so a run cut short by a
+# time limit can be resumed from its finished representations (representations/<model>/).
 set -u
 DEST=${1:?usage: group_study_gpu.sh DEST VARIANT [overrides...]}
 NAME=${2:?usage: group_study_gpu.sh DEST VARIANT [overrides...]}
@@ -34,7 +35,7 @@ train "$@" --stop-after pretrain --models vae2 >"$LOGS/vae2.log" 2>&1 &
 vae2_pid=$!
 (
   # If the vae2 process dies first, vae3 trains the image branch itself.
-  until [ -f "$RUN/checkpoints/image_branch/model.json" ]; do
+  until [ -f "$RUN/representations/image_branch/finished.json" ]; do
     kill -0 "$vae2_pid" 2>/dev/null || break
     sleep 5
   done

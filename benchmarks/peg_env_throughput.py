@@ -49,9 +49,9 @@ from timing import (
 )
 
 from envs.peg_insertion import PegConfig, PegInsertion
-from mvt_jax import peg_pipeline
-from mvt_jax import peg_representation as rep
 from mvt_jax.models.multimodal import MultimodalModel
+from mvt_jax.tasks import peg
+from mvt_jax.tasks import peg_representation as rep
 
 
 def random_action_steps(
@@ -97,13 +97,13 @@ def latent_env(image_env: PegInsertion, seed: int = 0):
     """The env as the latent PPO policy steps it: images rendered, then the frozen encoder of the
     `gpu` preset's representation (fresh parameters: the same compute as trained ones) on RGB,
     depth, F/T and proprio, obs['state'] = z + proprio. No flow labels (policies read none)."""
-    cfg = dataclasses.replace(peg_pipeline.PRESETS["gpu"](), env=image_env.config)
-    model_cfg = peg_pipeline.representation_config(cfg, cfg.representations[0]).model
+    cfg = dataclasses.replace(peg.PRESETS["gpu"](), env=image_env.config)
+    model_cfg = peg.representation_config(cfg, cfg.representations[0]).model
     model_cfg = dataclasses.replace(model_cfg, image_size=image_env.config.image_size)
     model_cfg.validate()  # the representation takes 64 or 128 px: say so, not a shape error
     model = MultimodalModel(model_cfg)
-    encode = peg_pipeline.representation_encoder(model, rep.init_params(model, seed))
-    return peg_pipeline.latent_policy_env(peg_pipeline.acting_env(cfg), encode)
+    encode = peg.representation_encoder(model, rep.init_params(model, seed))
+    return peg.latent_policy_env(peg.acting_env(cfg), encode)
 
 
 def playground_env(name: str):

@@ -3,10 +3,10 @@
   python benchmarks/peg_heuristic_success.py --shapes square hexagon --worlds 64 --steps 60
 
 `--worlds` episodes of `--steps` control steps per shape, scored as the pipeline's evaluation
-scores every policy (peg_pipeline.success_rates: one jitted program, vmapped worlds; images off;
-exact hole knowledge, optional `--aim-error` in metres towards each `--aim-angle`, degrees from
-the world's +x axis). Reports the fraction of episodes inserted at the last step, ever inserted,
-and the median first-success step.
+scores every policy (mvt_jax.tasks.peg.success_rates: one jitted program, vmapped worlds;
+images off; exact hole knowledge, optional `--aim-error` in metres towards each `--aim-angle`,
+degrees from the world's +x axis). Reports the fraction of episodes inserted at the last step,
+ever inserted, and the median first-success step.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from timing import Results, add_solver_argument, header
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
-from mvt_jax.peg_pipeline import success_rates
+from mvt_jax.tasks.peg import success_rates
 
 
 def aimed_heuristic(env: PegInsertion, aim_error: float, aim_angle: float):

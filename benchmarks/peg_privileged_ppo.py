@@ -15,9 +15,9 @@
 brax PPO (mvt_jax.policy.ppo, the pipeline's trainer, peg PPO defaults: 100-step episodes,
 discount 0.97) on `privileged_state` with images off, then the trained policy and the scripted
 heuristic scored together on the same `--worlds` episodes of `--steps` control steps
-(peg_pipeline.success_rates). Reports training time (compile included), brax's evaluation reward
-curve and each policy's fraction inserted at the last step, ever inserted, and median first-
-success step. The upper bound the latent policies of the pipeline are compared against.
+(mvt_jax.tasks.peg.success_rates). Reports training time (compile included), brax's evaluation
+reward curve and each policy's fraction inserted at the last step, ever inserted, and median
+first-success step. The upper bound the latent policies of the pipeline are compared against.
 
 `--hole-error MM` blurs that bound the way an imperfect representation would: each world's
 policy (and the heuristic, for comparison) sees the hole displaced by a fixed Gaussian error of
@@ -38,9 +38,10 @@ from brax.envs.base import State, Wrapper
 from timing import Results, header
 
 from envs.peg_insertion import PegConfig, PegInsertion, heuristic_action
-from mvt_jax import files, peg_pipeline
+from mvt_jax import files
 from mvt_jax.policy import ppo
 from mvt_jax.policy.observation import PolicyObservation
+from mvt_jax.tasks import peg
 
 
 class HoleBelief(Wrapper):
@@ -76,9 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--unroll-length", type=int, default=ppo.PPOConfig.unroll_length)
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument("--entropy-cost", type=float, default=ppo.PPOConfig.entropy_cost)
-    parser.add_argument(
-        "--discounting", type=float, default=peg_pipeline.peg_ppo_config().discounting
-    )
+    parser.add_argument("--discounting", type=float, default=peg.peg_ppo_config().discounting)
     parser.add_argument("--gae-lambda", type=float, default=ppo.PPOConfig.gae_lambda)
     parser.add_argument(
         "--evals", type=int, default=6, help="brax evaluations; 0: none (none compiled)"
@@ -110,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.hole_error > 0:
         env = HoleBelief(env, args.hole_error / 1000.0)
     wrapped = PolicyObservation(env, "privileged")
-    cfg = peg_pipeline.peg_ppo_config(
+    cfg = peg.peg_ppo_config(
         observation="privileged",
         num_timesteps=args.timesteps,
         num_envs=args.envs,
@@ -145,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         "ppo-privileged": lambda state, key: act(wrapped.observe(state.obs), key),
         "heuristic": lambda state, key: heuristic_action(env, state),
     }
-    rates = peg_pipeline.success_rates(env, policies, args.worlds, args.steps, args.seed + 1)
+    rates = peg.success_rates(env, policies, args.worlds, args.steps, args.seed + 1)
     for i, (name, rate) in enumerate(rates.items()):
         extra = {"train_seconds": train_seconds, "eval_reward_curve": curve} if i == 0 else {}
         results.add({"policy": name, **rate, **extra})

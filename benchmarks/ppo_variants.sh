@@ -7,10 +7,11 @@
 #       kl "--config.ppo.learning_rate_schedule=adaptive_kl" late "--config.ppo.late_learning_rate=1e-4"
 #
 # Each variant gets its own folder RUN_DIR-NAME: RUN_DIR's dataset hard-linked (only read when
-# reused) and its other files copied, less what PPO and the evaluation write (ppo/, config.json,
-# eval.json, report.md, metrics.jsonl, tb/, figures/); then `python train.py COMMON ARGS ARGS
-# --config.run_dir=RUN_DIR-NAME` reuses the collection and the representation and runs only PPO
-# and the evaluation. Logs go to RUN_DIR-NAME.log. Scores only: the variants share the card, so
+# reused) and its other files copied (its finished representations/ among them), less what PPO
+# and the evaluation write (ppo/, config.json, eval.json, report.md, metrics.jsonl, tb/,
+# figures/) and the stage markers (stages/: they name RUN_DIR's config and its eval.json);
+# then `python train.py COMMON ARGS ARGS --config.run_dir=RUN_DIR-NAME` reuses the collection
+# and the representation and runs only PPO and the evaluation. Logs go to RUN_DIR-NAME.log. Scores only: the variants share the card, so
 # their wall times are not benchmarks.
 set -u
 RUN=${1:?usage: ppo_variants.sh RUN_DIR "COMMON ARGS" NAME "ARGS" [NAME "ARGS" ...]}
@@ -25,6 +26,9 @@ RUN=${RUN%/}
 export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true}
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the card
 export TQDM_MININTERVAL=${TQDM_MININTERVAL:-30}  # keep the logs short
+# A run folder written before the task registry (checkpoints/, ppo/<kind>/) is brought to today's
+# layout first, in place, as train.py and eval.py do when they reopen one (runner.load_run).
+python -c 'import sys; from mvt_jax import runner; runner.load_run(sys.argv[1])' "$RUN" || exit 2
 
 pids=()
 names=()
@@ -35,7 +39,7 @@ while (($#)); do
   rm -rf "$out" && mkdir -p "$out"
   for entry in "$RUN"/*; do
     case $(basename "$entry") in
-      ppo | config.json | eval.json | report.md | metrics.jsonl | tb | figures) ;;
+      ppo | stages | config.json | eval.json | report.md | metrics.jsonl | tb | figures) ;;
       data) cp -al "$entry" "$out/" ;;
       *) cp -a "$entry" "$out/" ;;
     esac

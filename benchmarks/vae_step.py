@@ -5,9 +5,10 @@
 
 For the report's stride-2 transposed convolutions and for sub-pixel upsampling
 (VAEConfig.upsampling): one jitted gradient of the vae1 loss (compile time, then the median of
-`reps` calls), and the time per step of a `reps`-step epoch as pretrain.make_epoch builds it,
-as one jitted lax.scan and as a Python loop over a jitted step (the CPU default), both on the
-whole batch, and the loop with the gradient over slices of each of --slices samples
+`reps` calls), and the time per step of a `reps`-step epoch as pretrain.make_epoch builds it
+(of pretrain.make_step, on an image dataset gathered by pretrain.image_batch), as one jitted
+lax.scan and as a Python loop over a jitted step (the CPU default), both on the whole batch,
+and the loop with the gradient over slices of each of --slices samples
 (pretrain.cpu_micro_batch picks the CPU default per image size). --quick-vae: the `quick`
 preset's decoder widths instead of the report's.
 """
@@ -24,9 +25,10 @@ import jax.numpy as jnp
 import numpy as np
 from timing import Results, header
 
-from mvt_jax import group_study, losses, pretrain
+from mvt_jax import losses, pretrain
 from mvt_jax.models.conv_vae import VAEConfig
-from mvt_jax.pipeline import QUICK_VAE
+from mvt_jax.tasks import group_study
+from mvt_jax.tasks.group import QUICK_VAE
 
 
 def study_config(upsampling: str, quick: bool) -> group_study.StudyConfig:
@@ -73,21 +75,30 @@ def time_epoch(
     model = group_study.build_model("vae1", cfg, (size, size))
     params = group_study.init_params(model, (size, size), 0)
     weights = group_study.phases("vae1", cfg)[0].weights
-    loss = pretrain.make_loss(group_study.terms_fn(model), weights, cfg.l2, losses.l2_penalty)
+    terms = group_study.terms_fn(model)
+    loss = pretrain.make_loss(
+        lambda p, b, r, t: terms(p, b["images"], b["targets"], r, t),
+        weights,
+        cfg.l2,
+        losses.l2_penalty,
+    )
     optimizer = pretrain.make_optimizer(params, 1e-3, None)
-    epoch = pretrain.make_epoch(loss, optimizer, scan=scan, micro_batch=micro_batch)
+    step = pretrain.make_step(loss, optimizer, micro_batch=micro_batch)
+    epoch = pretrain.make_epoch(step, scan=scan)
     count = batch * steps
     rng = np.random.default_rng(0)
-    images = jnp.asarray(rng.integers(0, 256, (count, size, size, 3), dtype=np.uint8))
-    targets = jnp.zeros(count)
+    data = {
+        "images": jnp.asarray(rng.integers(0, 256, (count, size, size, 3), dtype=np.uint8)),
+        "targets": jnp.zeros(count),
+    }
     batches = np.arange(count, dtype=np.int32).reshape(steps, batch)
     state = pretrain.TrainState(
         params, optimizer.init(params), jnp.zeros((), jnp.int32), jax.random.PRNGKey(0)
     )
-    state, _ = epoch(state, images, targets, batches)
+    state, _ = epoch(state, data, batches)
     jax.block_until_ready(state.params)
     start = time.perf_counter()
-    state, _ = epoch(state, images, targets, batches)
+    state, _ = epoch(state, data, batches)
     jax.block_until_ready(state.params)
     return (time.perf_counter() - start) / steps
 

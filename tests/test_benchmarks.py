@@ -235,10 +235,10 @@ def test_the_peg_benchmarks_latent_rows_step_what_latent_ppo_sees():
     import peg_env_throughput
 
     from envs.peg_insertion import PegConfig, PegInsertion
-    from mvt_jax import peg_pipeline
+    from mvt_jax.tasks import peg
 
     env = peg_env_throughput.latent_env(PegInsertion(PegConfig(image_size=64)))
-    latent = peg_pipeline.PRESETS["gpu"]().representation.model.latent_dim
+    latent = peg.PRESETS["gpu"]().representation.model.latent_dim
     assert env.observation_size == {"state": (latent + 8,)}
     assert not env.env.config.flow_labels
 
