@@ -38,6 +38,7 @@ from tqdm import tqdm
 from mvt_jax import compat, files
 from mvt_jax import config as config_lib
 from mvt_jax.config import require
+from mvt_jax.policy import ppo_loop
 from mvt_jax.policy.observation import OBSERVATIONS
 
 compat.patch_brax()
@@ -49,6 +50,7 @@ LR_SCHEDULES = {
 
 
 SELECTIONS = ("last", "best_eval")
+TRAINERS = ("brax", "jax")
 # progress.jsonl's reward keys: brax's evaluations (deterministic policy, one episode per eval
 # env) and its training episodes (stochastic policy, the mean of the last 100 finished).
 EVAL_REWARD = "eval/episode_reward"
@@ -61,6 +63,10 @@ class PPOConfig:
     """brax PPO for either task. The policy is a small MLP on z (two layers, as in the papers)."""
 
     observation: str = "latent"  # latent | privileged | pixels
+    # "brax": brax.training.agents.ppo.train itself (its host loop); "jax": the same PPO as one
+    # jitted program of brax's parts (mvt_jax.policy.ppo_loop), resumable bit for bit, vmappable
+    # over seeds; it has no brax evaluations, adaptive-KL rate, best_eval or staggered episodes.
+    trainer: str = "brax"
     num_timesteps: int = 300_000
     num_envs: int = 64
     episode_length: int = 200  # the task never ends: episodes are cut, brax bootstraps the cut
@@ -110,6 +116,19 @@ class PPOConfig:
     stagger_episodes: bool = False
 
     def validate(self) -> None:
+        require(
+            self.trainer in TRAINERS,
+            f"ppo.trainer must be one of {list(TRAINERS)}, got {self.trainer!r}",
+        )
+        if self.trainer == "jax":
+            require(
+                self.learning_rate_schedule == "none"
+                and self.select == "last"
+                and not self.stagger_episodes,
+                "ppo.trainer=jax has no adaptive-KL rate, best_eval selection or staggered "
+                "episodes: set ppo.learning_rate_schedule=none, ppo.select=last, "
+                "ppo.stagger_episodes=false, or ppo.trainer=brax",
+            )
         require(
             self.observation in OBSERVATIONS,
             f"ppo.observation must be one of {OBSERVATIONS}, got {self.observation!r}",
@@ -275,6 +294,13 @@ def train(env, cfg: PPOConfig, folder: Path, seed: int = 0, log=lambda r: None, 
     out = policy_folder(folder)
     if files.is_finished(folder):
         print(f"[ppo] reusing {out}")
+        return out
+    if cfg.trainer == "jax":
+        params, seconds = ppo_loop.train_to_folder(
+            env, cfg, folder, network_factory(cfg), seed, log, desc
+        )
+        save_policy(out, cfg, env, params, {"train_seconds": seconds})
+        files.mark_finished(folder)  # last: the run's policy is saved
         return out
     done_steps, restore = 0, None
     resume = latest_checkpoint(folder)

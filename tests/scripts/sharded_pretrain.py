@@ -29,8 +29,8 @@ def main() -> None:
     targets = jnp.asarray(rng.normal(size=64).astype(np.float32))
     params = {"params": model.init(jax.random.PRNGKey(0), jnp.zeros((1, 8, 8, 1)))["params"]}
 
-    def terms(p, x, y, key, train):
-        return {"mse": jnp.square(model.apply(p, x) - y)}
+    def terms(p, batch, key, train):
+        return {"mse": jnp.square(model.apply(p, batch["images"]) - batch["targets"])}
 
     phase = pretrain.Phase("all", {"mse": 1.0}, None, epochs=3, select_best=None)
     common = dict(
@@ -61,7 +61,8 @@ def main() -> None:
         mesh,
     )
     step = jax.jit(pretrain.make_step(loss, opt, mesh))
-    hlo = step.lower(state, images, targets, jnp.arange(8)).compile().as_text()
+    data = {"images": images, "targets": targets}
+    hlo = step.lower(state, data, jnp.arange(8)).compile().as_text()
 
     try:
         pretrain.fit(params, terms, [phase], mesh=mesh, **{**common, "batch_size": 7})

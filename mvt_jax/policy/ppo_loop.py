@@ -1,0 +1,297 @@
+"""PPO as one jitted program assembled from brax's own parts (PureJaxRL's shape).
+
+    trainer = make_train(cfg, env)
+    state = trainer.init(key)                 # networks, Adam, normaliser, the envs, the key
+    state, metrics = trainer.chunk(state)     # chunk_iterations(cfg) iterations, one lax.scan
+    params, metrics = trainer.train(key)      # the whole run: jax.vmap(trainer.train)(keys) trains
+                                              # several seeds in one program
+
+The parts are brax's: `ppo.networks.make_ppo_networks` (or the vision networks) and its inference
+function, `ppo.losses.compute_ppo_loss` (GAE inside), `acting.generate_unroll`, the acme running
+statistics for the observation normaliser, and brax's training wrappers around the env (vmap,
+episode cut, auto-reset to the cached first state); the optimiser is optax's Adam, clipped, with
+the two-phase learning rate as an optax schedule inside the one run (no second run, no second
+compile, Adam's moments kept). One iteration is brax's training step: `batch_size *
+num_minibatches / num_envs` unrolls of `unroll_length` steps of every env, the normaliser updated
+on them, then `num_updates_per_batch` passes of `num_minibatches` shuffled minibatches.
+
+`train_to_folder` is the host loop around the chunks: a progress bar, one progress record per
+chunk, a checkpoint of the whole LoopState every `checkpoint_every_s` (atomic, flax msgpack) from
+which a killed run resumes to the params an uninterrupted one ends on, and the final policy saved
+as mvt_jax.policy.ppo saves brax's (so `ppo.load_policy` reads both).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from brax.envs.base import Env
+from brax.envs.wrappers import training as brax_training
+from brax.training import acting
+from brax.training.acme import running_statistics
+from brax.training.agents.ppo import losses as ppo_losses
+from brax.training.agents.ppo import networks as ppo_networks
+from flax import serialization, struct
+from tqdm import tqdm
+
+from mvt_jax import files
+
+CHECKPOINT = "loop_state.msgpack"  # in the PPO run's folder: the LoopState to resume from
+
+
+@struct.dataclass
+class LoopState:
+    params: ppo_losses.PPONetworkParams
+    optimizer_state: Any
+    normalizer: running_statistics.RunningStatisticsState
+    env_state: Any  # brax State of every env (wrapped: episode counters, first states)
+    key: jax.Array
+    iteration: jax.Array  # PPO iterations done
+
+
+class Trainer(NamedTuple):
+    init: Callable[[jax.Array], LoopState]
+    chunk: Callable[[LoopState], tuple[LoopState, dict]]  # chunk_iterations(cfg) iterations
+    train: Callable[
+        [jax.Array], tuple[Any, dict]
+    ]  # init + every chunk: (inference params, metrics)
+    network: ppo_networks.PPONetworks
+    chunks: int  # chunks in the whole run
+    steps_per_chunk: int  # env steps
+
+
+def _without_pixels(obs):
+    """What the normaliser sees: brax leaves `pixels/` keys out of it."""
+    return {k: v for k, v in obs.items() if not k.startswith("pixels/")}
+
+
+def steps_per_iteration(cfg) -> int:
+    return cfg.batch_size * cfg.num_minibatches * cfg.unroll_length
+
+
+def chunk_iterations(cfg) -> int:
+    """PPO iterations per jitted chunk (one progress record each): the run cut into about
+    cfg.training_curve_points chunks."""
+    needed = -(-cfg.num_timesteps // steps_per_iteration(cfg))
+    return max(1, needed // max(cfg.training_curve_points, 1))
+
+
+def iterations(cfg) -> int:
+    """PPO iterations of a run: whole chunks covering cfg.num_timesteps."""
+    needed = -(-cfg.num_timesteps // steps_per_iteration(cfg))
+    chunk = chunk_iterations(cfg)
+    return -(-needed // chunk) * chunk
+
+
+def learning_rate(cfg, total_iterations: int):
+    """The rate per optimiser update: cfg.learning_rate, then cfg.late_learning_rate from
+    late_from of the run on (one optax schedule in the one run)."""
+    if cfg.late_learning_rate <= 0:
+        return cfg.learning_rate
+    updates_per_iteration = cfg.num_updates_per_batch * cfg.num_minibatches
+    switch = int(cfg.late_from * total_iterations) * updates_per_iteration
+    ratio = cfg.late_learning_rate / cfg.learning_rate
+    return optax.piecewise_constant_schedule(cfg.learning_rate, {switch: ratio})
+
+
+def make_train(cfg, env: Env, network_factory) -> Trainer:
+    """The PPO program of `cfg` (a mvt_jax.policy.ppo.PPOConfig) on `env` (one world; wrapped
+    here in brax's training wrappers), with the networks of `network_factory`."""
+    total = iterations(cfg)
+    wrapped = brax_training.wrap(env, episode_length=cfg.episode_length, action_repeat=1)
+    obs_shape = jax.tree.map(lambda s: s, env.observation_size)
+    normalize = running_statistics.normalize if cfg.normalize_observations else None
+    network = network_factory(
+        obs_shape,
+        env.action_size,
+        **({"preprocess_observations_fn": normalize} if normalize else {}),
+    )
+    make_policy = ppo_networks.make_inference_fn(network)
+    clip = [optax.clip_by_global_norm(cfg.max_grad_norm)] if cfg.max_grad_norm > 0 else []
+    optimizer = optax.chain(*clip, optax.adam(learning_rate(cfg, total)))
+    unrolls = cfg.batch_size * cfg.num_minibatches // cfg.num_envs
+    steps_per_iteration = unrolls * cfg.num_envs * cfg.unroll_length
+
+    def loss(params, normalizer, data, key):
+        return ppo_losses.compute_ppo_loss(
+            params, normalizer, data, key, network, entropy_cost=cfg.entropy_cost,
+            discounting=cfg.discounting, gae_lambda=cfg.gae_lambda,
+        )  # fmt: skip
+
+    grad = jax.grad(loss, has_aux=True)
+
+    def init(key) -> LoopState:
+        k_policy, k_value, k_env, key = jax.random.split(key, 4)
+        params = ppo_losses.PPONetworkParams(
+            policy=network.policy_network.init(k_policy),
+            value=network.value_network.init(k_value),
+        )
+        env_state = wrapped.reset(jax.random.split(k_env, cfg.num_envs))
+        shapes = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape[1:], jnp.float32), env_state.obs
+        )
+        normalizer = running_statistics.init_state(_without_pixels(shapes))
+        return LoopState(
+            params, optimizer.init(params), normalizer, env_state, key, jnp.zeros((), jnp.int32)
+        )
+
+    def minibatch_step(carry, data, normalizer):
+        optimizer_state, params, key = carry
+        key, key_loss = jax.random.split(key)
+        grads, metrics = grad(params, normalizer, data, key_loss)
+        updates, optimizer_state = optimizer.update(grads, optimizer_state, params)
+        return (optimizer_state, optax.apply_updates(params, updates), key), metrics
+
+    def sgd_step(carry, _, data, normalizer):
+        optimizer_state, params, key = carry
+        key, key_perm, key_grad = jax.random.split(key, 3)
+        shuffled = jax.tree.map(
+            lambda x: jax.random.permutation(key_perm, x).reshape(
+                (cfg.num_minibatches, -1, *x.shape[1:])
+            ),
+            data,
+        )
+        step = lambda c, d: minibatch_step(c, d, normalizer)
+        (optimizer_state, params, _), metrics = jax.lax.scan(
+            step, (optimizer_state, params, key_grad), shuffled
+        )
+        return (optimizer_state, params, key), metrics
+
+    def iteration(state: LoopState, _):
+        key, key_unroll, key_sgd = jax.random.split(state.key, 3)
+        policy = make_policy((state.normalizer, state.params.policy, state.params.value))
+
+        def unroll(carry, _):
+            env_state, key = carry
+            key, key_now = jax.random.split(key)
+            env_state, data = acting.generate_unroll(
+                wrapped, env_state, policy, key_now, cfg.unroll_length,
+                extra_fields=("truncation", "episode_metrics", "episode_done"),
+            )  # fmt: skip
+            return (env_state, key), data
+
+        (env_state, _), data = jax.lax.scan(
+            unroll, (state.env_state, key_unroll), None, length=unrolls
+        )
+        # [unrolls, T, envs, ...] -> [unrolls * envs, T, ...], as brax's training step
+        data = jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2), data)
+        data = jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), data)
+        normalizer = running_statistics.update(state.normalizer, _without_pixels(data.observation))
+        (optimizer_state, params, _), losses = jax.lax.scan(
+            lambda c, x: sgd_step(c, x, data, normalizer),
+            (state.optimizer_state, state.params, key_sgd),
+            None,
+            length=cfg.num_updates_per_batch,
+        )
+        episodes = data.extras["state_extras"]
+        done = episodes["episode_done"]
+        finished = jnp.sum(done)
+        reward = jnp.sum(episodes["episode_metrics"]["sum_reward"] * done)
+        metrics = {
+            **jax.tree.map(jnp.mean, losses),
+            "episodes_finished": finished,
+            "episode_reward_sum": reward,
+        }
+        state = LoopState(params, optimizer_state, normalizer, env_state, key, state.iteration + 1)
+        return state, metrics
+
+    def chunk(state: LoopState):
+        state, metrics = jax.lax.scan(iteration, state, None, length=chunk_iterations(cfg))
+        finished = jnp.sum(metrics.pop("episodes_finished"))
+        reward = jnp.sum(metrics.pop("episode_reward_sum"))
+        metrics = jax.tree.map(jnp.mean, metrics)
+        # The training episodes that ended in this chunk (stochastic policy): their mean reward.
+        metrics["episode/sum_reward"] = reward / jnp.maximum(finished, 1)
+        metrics["episode/finished"] = finished
+        return state, metrics
+
+    chunks = total // chunk_iterations(cfg)
+
+    def train(key):
+        state, metrics = jax.lax.scan(lambda s, _: chunk(s), init(key), None, length=chunks)
+        return inference_params(state), metrics
+
+    return Trainer(init, chunk, train, network, chunks, chunk_iterations(cfg) * steps_per_iteration)
+
+
+def inference_params(state: LoopState):
+    """(normaliser, policy, value) params: what brax's inference function and checkpoints hold."""
+    return (state.normalizer, state.params.policy, state.params.value)
+
+
+def save_state(path: Path, state: LoopState) -> None:
+    """The whole LoopState (host copy), atomically: a crash leaves the previous save."""
+    payload = serialization.msgpack_serialize(serialization.to_state_dict(jax.device_get(state)))
+    files.atomic_write(path, lambda f: f.write(payload))
+
+
+def load_state(path: Path, like: LoopState) -> LoopState:
+    restored = serialization.from_state_dict(
+        like, serialization.msgpack_restore(Path(path).read_bytes())
+    )
+    return jax.tree.map(jnp.asarray, restored)
+
+
+def train_to_folder(
+    env: Env,
+    cfg,
+    folder: Path,
+    network_factory,
+    seed: int = 0,
+    log: Callable[[dict], None] = lambda record: None,
+    desc: str = "ppo",
+    checkpoint_every_s: float = 60.0,
+) -> tuple[Any, float]:
+    """Runs make_train's chunks on the host: a progress bar, one record per chunk appended to
+    folder/progress.jsonl and passed to `log`, the LoopState saved every checkpoint_every_s
+    (and at the end) to folder/CHECKPOINT, from which a killed run resumes; returns the final
+    inference params and the training seconds (those before a resume included)."""
+    trainer = make_train(cfg, env, network_factory)
+    chunk = jax.jit(trainer.chunk, donate_argnums=0)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path, progress = folder / CHECKPOINT, folder / "progress.jsonl"
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(seed))
+    earlier = 0.0
+    if path.exists():
+        state = load_state(path, state)
+        kept, _ = files.keep_jsonl(progress, lambda r: r["iteration"] <= int(state.iteration))
+        earlier = max((r["seconds"] for r in kept), default=0.0)
+        print(f"[ppo] resuming at iteration {int(state.iteration)} from {path}")
+    else:
+        files.keep_jsonl(progress, lambda r: False)
+    done = int(state.iteration) // chunk_iterations(cfg)
+    start, saved = time.perf_counter() - earlier, time.perf_counter()
+    total_steps = trainer.chunks * trainer.steps_per_chunk
+    with tqdm(
+        total=total_steps, initial=done * trainer.steps_per_chunk, desc=desc, unit="step"
+    ) as bar:
+        for number in range(done, trainer.chunks):
+            state, metrics = chunk(state)
+            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            record = {
+                "step": (number + 1) * trainer.steps_per_chunk,
+                "iteration": int(state.iteration),
+                "seconds": time.perf_counter() - start,
+                **metrics,
+            }
+            files.append_jsonl(progress, record)
+            log(record)
+            bar.update(trainer.steps_per_chunk)
+            bar.set_postfix_str(f"train reward {record['episode/sum_reward']:.1f}")
+            last = number + 1 == trainer.chunks
+            if last or time.perf_counter() - saved >= checkpoint_every_s:
+                save_state(path, state)
+                saved = time.perf_counter()
+    return inference_params(state), time.perf_counter() - start
+
+
+def steps(cfg) -> int:
+    """Env steps a run of cfg takes (whole chunks)."""
+    return iterations(cfg) * steps_per_iteration(cfg)

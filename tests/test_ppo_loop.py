@@ -1,0 +1,112 @@
+"""PPO as one jitted program of brax's parts (mvt_jax.policy.ppo_loop): it learns the trivial task
+as brax's own trainer does, seeds vmapped in one program are the separate runs, a killed run
+resumes to the params of one never killed, and the saved policy acts as the trained one."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from target_env import TINY, TargetEnv
+
+from mvt_jax import files
+from mvt_jax.policy import ppo, ppo_loop
+
+LOOP = dataclasses.replace(TINY, trainer="jax")
+# A few iterations, for the tests that compare whole runs.
+SHORT = dataclasses.replace(LOOP, num_timesteps=2_400, training_curve_points=3)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("loop")
+    records = []
+    policy_dir = ppo.train(TargetEnv(), LOOP, folder, seed=0, log=records.append)
+    return folder, policy_dir, records
+
+
+def _leaves_equal(a, b) -> None:
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_the_loop_learns_the_trivial_task_as_brax_s_trainer_does(trained):
+    folder, _, records = trained
+    # Random actions score about -13 per 20-step episode; brax's ppo.train at these settings
+    # ends above -2 (test_policy.py): so must this loop's stochastic training episodes.
+    rewards = [r["episode/sum_reward"] for r in records]
+    assert rewards[0] < -5.0 and rewards[-1] > -3.0, rewards
+    assert [r["step"] for r in records] == sorted(r["step"] for r in records)
+    assert records[-1]["step"] == ppo_loop.steps(LOOP) >= LOOP.num_timesteps
+    assert len(records) == ppo_loop.iterations(LOOP) // ppo_loop.chunk_iterations(LOOP)
+    assert files.is_finished(folder)
+
+
+def test_the_saved_policy_acts_as_the_trained_one_and_tracks_its_target(trained):
+    folder, policy_dir, _ = trained
+    policy, params = ppo.load_policy(policy_dir)
+    obs = {"state": jnp.linspace(-1.0, 1.0, 7)[:, None]}
+    actions = policy(obs, jax.random.PRNGKey(0))
+    state = ppo_loop.load_state(folder / ppo_loop.CHECKPOINT, _like(LOOP))
+    _leaves_equal(params, ppo_loop.inference_params(state))
+    assert np.all(np.diff(actions[:, 0]) > 0), actions
+    np.testing.assert_allclose(actions[:, 0], obs["state"][:, 0], atol=0.6)
+    assert json.loads((policy_dir / "policy.json").read_text())["ppo"]["trainer"] == "jax"
+
+
+def _like(cfg):
+    trainer = ppo_loop.make_train(cfg, TargetEnv(), ppo.network_factory(cfg))
+    return jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+
+
+def test_seeds_vmapped_in_one_program_are_the_separate_runs():
+    trainer = ppo_loop.make_train(SHORT, TargetEnv(), ppo.network_factory(SHORT))
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    together = jax.jit(jax.vmap(trainer.train))(keys)
+    train = jax.jit(trainer.train)
+    for i in range(2):
+        alone = train(keys[i])
+        for x, y in zip(jax.tree.leaves(together), jax.tree.leaves(alone), strict=True):
+            np.testing.assert_allclose(np.asarray(x)[i], np.asarray(y), rtol=1e-5, atol=1e-6)
+
+
+def test_a_killed_run_resumes_to_the_params_of_one_never_killed(tmp_path):
+    network = ppo.network_factory(SHORT)
+    whole, _ = ppo_loop.train_to_folder(TargetEnv(), SHORT, tmp_path / "whole", network)
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_the_second_chunk(record):
+        if record["iteration"] > ppo_loop.chunk_iterations(SHORT):
+            raise Killed  # before that chunk's save: the run resumes from the first chunk's
+
+    folder = tmp_path / "killed"
+    with pytest.raises(Killed):
+        ppo_loop.train_to_folder(
+            TargetEnv(), SHORT, folder, network, log=kill_at_the_second_chunk,
+            checkpoint_every_s=0.0,
+        )  # fmt: skip
+    resumed, _ = ppo_loop.train_to_folder(TargetEnv(), SHORT, folder, network)
+    _leaves_equal(resumed, whole)
+    records = files.read_jsonl(folder / "progress.jsonl")
+    assert [r["iteration"] for r in records] == sorted({r["iteration"] for r in records})
+
+
+def test_the_jax_trainer_refuses_what_it_does_not_do():
+    with pytest.raises(ValueError, match="ppo.trainer=jax has no adaptive-KL"):
+        dataclasses.replace(LOOP, learning_rate_schedule="adaptive_kl").validate()
+    with pytest.raises(ValueError, match="ppo.trainer must be one of"):
+        dataclasses.replace(LOOP, trainer="torch").validate()
+
+
+def test_a_late_learning_rate_is_one_schedule_in_the_one_run():
+    cfg = dataclasses.replace(SHORT, learning_rate=1e-3, late_learning_rate=1e-4, late_from=0.5)
+    schedule = ppo_loop.learning_rate(cfg, total_iterations=4)
+    updates = cfg.num_updates_per_batch * cfg.num_minibatches
+    assert float(schedule(2 * updates - 1)) == pytest.approx(1e-3)
+    assert float(schedule(2 * updates)) == pytest.approx(1e-4)
