@@ -1,7 +1,8 @@
 """PPO training env steps/s on the group task by what the policy sees (issue 4).
 
   python benchmarks/ppo_throughput.py [--observations latent privileged pixels]
-      [--envs 1024 4096 16384] [--image-size 64] [--iterations 4] [--json PATH]
+      [--envs 1024 4096 16384] [--trainers brax jax] [--image-size 64] [--iterations 4]
+      [--json PATH]
 
 Each observation kind runs brax's PPO (`mvt_jax.policy.ppo.train`, the trainer train.py uses) for
 two epochs of `iterations` training iterations. brax times each epoch (`training/sps`): the first
@@ -13,6 +14,10 @@ then ignores it. `--envs` sweeps the number of environments (rows carry it as `w
 scaling plot); each iteration steps every env `--unroll` steps per minibatch, the minibatch
 `--batch-size` (default: envs / minibatches, so one iteration is one unroll of every env in each
 minibatch, whatever the number of envs).
+
+`--trainers` also times the same PPO as one jitted program of brax's parts
+(`mvt_jax.policy.ppo_loop`, `ppo.trainer=jax`) in the same process: its chunk of `iterations`
+iterations compiled ahead (`.lower().compile()`, the compile time), run once, then timed.
 """
 
 from __future__ import annotations
@@ -23,12 +28,13 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
 import timing
 from group_env_throughput import latent_env
 
 from envs.group_orientation import GroupConfig, GroupOrientation
 from mvt_jax import files
-from mvt_jax.policy import ppo
+from mvt_jax.policy import ppo, ppo_loop
 from mvt_jax.policy.observation import PolicyObservation
 
 
@@ -44,7 +50,9 @@ def batch_size(envs: int, args) -> int:
     return args.batch_size or envs // args.minibatches
 
 
-def measure(kind: str, envs: int, args) -> dict:
+def measure(kind: str, envs: int, args, trainer: str = "brax") -> dict:
+    if trainer == "jax":
+        return measure_loop(kind, envs, args)
     cfg = ppo.PPOConfig(
         observation=kind,
         num_envs=envs,
@@ -70,6 +78,7 @@ def measure(kind: str, envs: int, args) -> dict:
     first_s = epoch_steps / first["training/sps"]
     second_s = epoch_steps / second["training/sps"]
     return {
+        "trainer": "brax",
         "observation": kind,
         "worlds": envs,
         "envs": envs,
@@ -80,6 +89,43 @@ def measure(kind: str, envs: int, args) -> dict:
         "first_epoch_s": first_s,
         "compile_s": first_s - second_s,
         "wall_s_incl_evals": wall,
+    }
+
+
+def measure_loop(kind: str, envs: int, args) -> dict:
+    """The same PPO iterations as one jitted program (ppo_loop): a chunk of --iterations."""
+    cfg = ppo.PPOConfig(
+        trainer="jax",
+        observation=kind,
+        num_envs=envs,
+        batch_size=batch_size(envs, args),
+        num_minibatches=args.minibatches,
+        unroll_length=args.unroll,
+        episode_length=args.episode_length,
+        training_curve_points=2,
+    )
+    cfg = dataclasses.replace(cfg, num_timesteps=2 * args.iterations * ppo.steps_per_iteration(cfg))
+    trainer = ppo_loop.make_train(cfg, policy_env(kind, args.image_size), ppo.network_factory(cfg))
+    state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+    start = time.perf_counter()
+    chunk = jax.jit(trainer.chunk).lower(state).compile()
+    compile_s = time.perf_counter() - start
+    state = jax.block_until_ready(chunk(state)[0])  # the first run (allocations)
+    start = time.perf_counter()
+    jax.block_until_ready(chunk(state))
+    epoch_s = time.perf_counter() - start
+    return {
+        "trainer": "jax",
+        "observation": kind,
+        "worlds": envs,
+        "envs": envs,
+        "batch_size": cfg.batch_size,
+        "env_steps_per_epoch": trainer.steps_per_chunk,
+        "train_env_steps_per_s": trainer.steps_per_chunk / epoch_s,
+        "epoch_s": epoch_s,
+        "first_epoch_s": None,
+        "compile_s": compile_s,
+        "wall_s_incl_evals": None,
     }
 
 
@@ -94,6 +140,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--iterations", type=int, default=4, help="training iterations per epoch")
     parser.add_argument("--eval-envs", type=int, default=128)
     parser.add_argument("--episode-length", type=int, default=200)
+    parser.add_argument("--trainers", nargs="+", choices=ppo.TRAINERS, default=["brax"])
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     for envs in args.envs:  # before anything is compiled
@@ -106,12 +153,14 @@ def main(argv: list[str] | None = None) -> None:
     results = timing.Results(args.json, head)
     for envs in args.envs:
         for kind in args.observations:
-            row = results.add(measure(kind, envs, args))
-            print(
-                f"{kind:>10}: {row['train_env_steps_per_s']:,.0f} env steps/s at {envs} envs "
-                f"(epoch {row['epoch_s']:.2f} s; compile ~{row['compile_s']:.1f} s)",
-                flush=True,
-            )
+            for trainer in args.trainers:
+                row = results.add(measure(kind, envs, args, trainer))
+                print(
+                    f"{kind:>10} ({trainer}): {row['train_env_steps_per_s']:,.0f} env steps/s at "
+                    f"{envs} envs "
+                    f"(epoch {row['epoch_s']:.2f} s; compile ~{row['compile_s']:.1f} s)",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -390,9 +390,11 @@ def fit(
             start = time.perf_counter()
             batches = shuffled_batches(rng, train_index, batch_size)
             state, train_metrics = epoch_fn(state, data, batches)
-            train_metrics = jax.device_get(train_metrics)
-            seconds = time.perf_counter() - start  # training only; validation is not counted
-            val_metrics = jax.device_get(validate(state.params))
+            # One wait for both, so validation is dispatched while training still runs:
+            # `seconds` counts the epoch's training and validation together.
+            val_metrics = validate(state.params)
+            train_metrics, val_metrics = jax.device_get((train_metrics, val_metrics))
+            seconds = time.perf_counter() - start
             record = {
                 "phase": phase.name,
                 "phase_index": phase_number,

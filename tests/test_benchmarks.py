@@ -158,13 +158,18 @@ def test_ppo_throughput_trains_on_the_latent_and_on_pixels(tmp_path):
         "ppo_throughput.py",
         *("--observations", "latent", "pixels", "--envs", "4", "--batch-size", "4"),
         *("--minibatches", "2", "--unroll", "5", "--iterations", "1", "--eval-envs", "2"),
-        *("--episode-length", "10", "--image-size", "16"),
+        *("--episode-length", "10", "--image-size", "16", "--trainers", "brax", "jax"),
         tmp_path=tmp_path,
     )
-    rows = {row["observation"]: row for row in result["rows"]}
-    assert set(rows) == {"latent", "pixels"}
+    rows = {(row["observation"], row["trainer"]): row for row in result["rows"]}
+    assert set(rows) == {(k, t) for k in ("latent", "pixels") for t in ("brax", "jax")}
     for row in rows.values():
         assert row["envs"] == 4 and row["train_env_steps_per_s"] > 0 and row["compile_s"] > 0
+    # both trainers time the same work: the same env steps per timed epoch
+    assert (
+        rows["latent", "brax"]["env_steps_per_epoch"]
+        == rows["latent", "jax"]["env_steps_per_epoch"]
+    )
 
 
 def test_ppo_throughput_sweeps_envs_with_a_minibatch_of_every_env(tmp_path, monkeypatch):
@@ -175,7 +180,7 @@ def test_ppo_throughput_sweeps_envs_with_a_minibatch_of_every_env(tmp_path, monk
 
     calls = []
 
-    def measure(kind, envs, args):
+    def measure(kind, envs, args, trainer="brax"):
         calls.append((kind, envs, ppo_throughput.batch_size(envs, args)))
         return {
             "observation": kind,

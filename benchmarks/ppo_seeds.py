@@ -1,0 +1,82 @@
+"""Several PPO seeds in one program: wall time of N seeds of the group `gpu` preset's PPO against
+one, on the frozen latent (mvt_jax.policy.ppo_loop, `jax.vmap` of the whole run over seed keys).
+
+  python benchmarks/ppo_seeds.py [--seeds 1 8] [--timesteps 3000000] [--envs 4096] [--json PATH]
+
+Each count of seeds is compiled ahead (`.lower().compile()`, reported apart) and run once; the
+run time is the whole training of every seed (`--timesteps` env steps each). The latent encoder is
+a freshly initialised VAE of the `gpu` preset (group_env_throughput.latent_env: the compute of a
+trained one). A GPU is mostly idle at one seed of these small networks, so N seeds together
+should cost far less than N runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+import timing
+from ppo_throughput import policy_env
+
+from mvt_jax.policy import ppo, ppo_loop
+from mvt_jax.tasks import group
+
+
+def measure(seeds: int, args) -> dict:
+    cfg = dataclasses.replace(
+        group.PRESETS["gpu"]().ppo,
+        trainer="jax",
+        observation="latent",
+        num_timesteps=args.timesteps,
+        num_envs=args.envs,
+    )
+    cfg.validate()
+    trainer = ppo_loop.make_train(
+        cfg, policy_env("latent", args.image_size), ppo.network_factory(cfg)
+    )
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    start = time.perf_counter()
+    train = jax.jit(jax.vmap(trainer.train)).lower(keys).compile()
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    _, metrics = jax.block_until_ready(train(keys))
+    run_s = time.perf_counter() - start
+    final = jax.device_get(metrics["episode/sum_reward"])[:, -1]
+    steps = ppo_loop.steps(cfg)
+    return {
+        "seeds": seeds,
+        "envs": cfg.num_envs,
+        "env_steps_per_seed": steps,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "env_steps_per_s": seeds * steps / run_s,
+        "final_training_reward_mean": float(final.mean()),
+        "final_training_reward_min": float(final.min()),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
+    parser.add_argument("--timesteps", type=int, default=3_000_000)
+    parser.add_argument("--envs", type=int, default=4096)
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    if any(s < 1 for s in args.seeds):
+        parser.error("--seeds must be >= 1")
+    results = timing.Results(args.json, timing.header("ppo_seeds", image_size=args.image_size))
+    for seeds in args.seeds:
+        row = results.add(measure(seeds, args))
+        print(
+            f"{seeds} seeds: {row['run_s']:.1f} s run, {row['compile_s']:.1f} s compile, "
+            f"{row['env_steps_per_s']:,.0f} env steps/s",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
