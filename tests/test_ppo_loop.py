@@ -110,3 +110,19 @@ def test_a_late_learning_rate_is_one_schedule_in_the_one_run():
     updates = cfg.num_updates_per_batch * cfg.num_minibatches
     assert float(schedule(2 * updates - 1)) == pytest.approx(1e-3)
     assert float(schedule(2 * updates)) == pytest.approx(1e-4)
+
+
+def test_a_loop_state_over_the_mjx_env_round_trips_through_its_save(tmp_path):
+    """The env state holds MJX's Data, which flax's state dicts do not know: saved by leaves."""
+    from mvt_jax.tasks import group
+
+    cfg = group.TASK.make_config("cpu-smoke")
+    ppo_cfg = dataclasses.replace(cfg.ppo, trainer="jax", observation="privileged")
+    env = group.TASK.policy_env(cfg, "privileged", {})
+    state = jax.jit(ppo_loop.make_train(ppo_cfg, env, ppo.network_factory(ppo_cfg)).init)(
+        jax.random.PRNGKey(0)
+    )
+    ppo_loop.save_state(tmp_path / "state.msgpack", state)
+    back = ppo_loop.load_state(tmp_path / "state.msgpack", state)
+    assert jax.tree.structure(back) == jax.tree.structure(state)
+    _leaves_equal(back, state)

@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from brax.envs.base import Env
 from brax.envs.wrappers import training as brax_training
@@ -226,16 +227,22 @@ def inference_params(state: LoopState):
 
 
 def save_state(path: Path, state: LoopState) -> None:
-    """The whole LoopState (host copy), atomically: a crash leaves the previous save."""
-    payload = serialization.msgpack_serialize(serialization.to_state_dict(jax.device_get(state)))
+    """The whole LoopState (host copy), atomically: a crash leaves the previous save. Saved as
+    its leaves in order (the env state holds MJX's Data, which flax's state dicts do not know);
+    `load_state` puts them back into the structure of a state of the same run."""
+    leaves = [np.asarray(leaf) for leaf in jax.tree.leaves(jax.device_get(state))]
+    payload = serialization.msgpack_serialize({"leaves": {str(i): x for i, x in enumerate(leaves)}})
     files.atomic_write(path, lambda f: f.write(payload))
 
 
 def load_state(path: Path, like: LoopState) -> LoopState:
-    restored = serialization.from_state_dict(
-        like, serialization.msgpack_restore(Path(path).read_bytes())
-    )
-    return jax.tree.map(jnp.asarray, restored)
+    saved = serialization.msgpack_restore(Path(path).read_bytes())["leaves"]
+    treedef = jax.tree.structure(like)
+    if len(saved) != treedef.num_leaves:
+        raise ValueError(
+            f"{path} holds {len(saved)} arrays, this run's state has {treedef.num_leaves}"
+        )
+    return jax.tree.unflatten(treedef, [jnp.asarray(saved[str(i)]) for i in range(len(saved))])
 
 
 def train_to_folder(
