@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 import timing
 from ppo_throughput import policy_env
 
@@ -44,7 +45,8 @@ def measure(seeds: int, args) -> dict:
     start = time.perf_counter()
     _, metrics = jax.block_until_ready(train(keys))
     run_s = time.perf_counter() - start
-    final = jax.device_get(metrics["episode/sum_reward"])[:, -1]
+    rewards = jax.device_get(metrics["episode/sum_reward"])  # [seeds, chunks], NaN: none ended
+    final = np.array([r[np.isfinite(r)][-1] if np.isfinite(r).any() else np.nan for r in rewards])
     steps = ppo_loop.steps(cfg)
     return {
         "seeds": seeds,
@@ -53,8 +55,9 @@ def measure(seeds: int, args) -> dict:
         "compile_s": compile_s,
         "run_s": run_s,
         "env_steps_per_s": seeds * steps / run_s,
-        "final_training_reward_mean": float(final.mean()),
-        "final_training_reward_min": float(final.min()),
+        # each seed's last chunk in which training episodes ended: their mean reward
+        "final_training_reward_mean": float(np.nanmean(final)),
+        "final_training_reward_min": float(np.nanmin(final)),
     }
 
 

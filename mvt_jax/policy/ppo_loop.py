@@ -207,8 +207,9 @@ def make_train(cfg, env: Env, network_factory) -> Trainer:
         finished = jnp.sum(metrics.pop("episodes_finished"))
         reward = jnp.sum(metrics.pop("episode_reward_sum"))
         metrics = jax.tree.map(jnp.mean, metrics)
-        # The training episodes that ended in this chunk (stochastic policy): their mean reward.
-        metrics["episode/sum_reward"] = reward / jnp.maximum(finished, 1)
+        # The training episodes that ended in this chunk (stochastic policy): their mean reward;
+        # NaN when none ended in it (episodes longer than a chunk; the record then leaves it out).
+        metrics["episode/sum_reward"] = jnp.where(finished > 0, reward / finished, jnp.nan)
         metrics["episode/finished"] = finished
         return state, metrics
 
@@ -282,6 +283,8 @@ def train_to_folder(
         for number in range(done, trainer.chunks):
             state, metrics = chunk(state)
             metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            if not metrics["episode/finished"]:  # no training episode ended in this chunk
+                del metrics["episode/sum_reward"]
             record = {
                 "step": (number + 1) * trainer.steps_per_chunk,
                 "iteration": int(state.iteration),
@@ -291,7 +294,8 @@ def train_to_folder(
             files.append_jsonl(progress, record)
             log(record)
             bar.update(trainer.steps_per_chunk)
-            bar.set_postfix_str(f"train reward {record['episode/sum_reward']:.1f}")
+            if record["episode/finished"]:
+                bar.set_postfix_str(f"train reward {record['episode/sum_reward']:.1f}")
             last = number + 1 == trainer.chunks
             if last or time.perf_counter() - saved >= checkpoint_every_s:
                 save_state(path, state)
