@@ -172,6 +172,21 @@ def test_ppo_throughput_trains_on_the_latent_and_on_pixels(tmp_path):
     )
 
 
+def test_ppo_seeds_trains_every_seed_in_one_program(tmp_path):
+    """The seeds script at CPU size: one seed and two seeds, each a whole (one-iteration) run."""
+    result = _run(
+        "ppo_seeds.py",
+        *("--seeds", "1", "2", "--timesteps", "2000", "--envs", "16", "--image-size", "16"),
+        tmp_path=tmp_path,
+    )
+    assert [row["seeds"] for row in result["rows"]] == [1, 2]
+    for row in result["rows"]:
+        assert row["env_steps_per_seed"] >= 2000 and row["run_s"] > 0 and row["compile_s"] > 0
+        assert row["env_steps_per_s"] == pytest.approx(
+            row["seeds"] * row["env_steps_per_seed"] / row["run_s"]
+        )
+
+
 def test_ppo_throughput_sweeps_envs_with_a_minibatch_of_every_env(tmp_path, monkeypatch):
     """The sweep's plumbing (the trainer itself runs in the test above): every env count with
     every observation kind, in order, each a row that carries it as the plot's `worlds`."""
