@@ -37,6 +37,14 @@ def test_sharded_pretraining_matches_one_device():
     assert "does not split over 2 devices" in result["bad_split"]
 
 
+def test_the_jitted_ppo_loop_split_over_two_devices_is_the_one_device_run():
+    result = _on_two_devices("ppo_loop_two_devices.py", timeout=300)
+    assert result["env_state_devices"] == [0, 1]  # each device steps its half of the envs
+    assert result["max_diff"] < 1e-5, result  # the same params, up to float reassociation
+    assert result["collectives"], "nothing crossed the devices: the envs were not split"
+    assert "ppo.num_envs 15 does not split over 2 devices" in result["refused"]
+
+
 def test_ppo_runs_and_learns_on_two_devices_on_state_and_on_a_latent():
     result = _on_two_devices("ppo_two_devices.py", timeout=600)
     rewards = result["rewards"]

@@ -41,7 +41,7 @@ from brax.training.agents.ppo import networks as ppo_networks
 from flax import serialization, struct
 from tqdm import tqdm
 
-from mvt_jax import files
+from mvt_jax import files, sharding
 
 CHECKPOINT = "loop_state.msgpack"  # in the PPO run's folder: the LoopState to resume from
 
@@ -101,9 +101,17 @@ def learning_rate(cfg, total_iterations: int):
     return optax.piecewise_constant_schedule(cfg.learning_rate, {switch: ratio})
 
 
-def make_train(cfg, env: Env, network_factory) -> Trainer:
+def make_train(cfg, env: Env, network_factory, mesh="auto") -> Trainer:
     """The PPO program of `cfg` (a mvt_jax.policy.ppo.PPOConfig) on `env` (one world; wrapped
-    here in brax's training wrappers), with the networks of `network_factory`."""
+    here in brax's training wrappers), with the networks of `network_factory`.
+
+    mesh: "auto" splits the envs over every local device (a 1-D `data` mesh, sharding.data_mesh;
+    one device: nothing to split), None keeps one device, or a Mesh. Only the envs' state is
+    constrained to the mesh; the parameters stay replicated and XLA partitions the rest of the
+    program (the minibatches' gradients are all-reduced), so the result is the one-device result
+    up to float reassociation."""
+    mesh = sharding.resolve(mesh)
+    sharding.check_batch(cfg.num_envs, mesh, "ppo.num_envs")
     total = iterations(cfg)
     wrapped = brax_training.wrap(env, episode_length=cfg.episode_length, action_repeat=1)
     obs_shape = jax.tree.map(lambda s: s, env.observation_size)
@@ -133,7 +141,7 @@ def make_train(cfg, env: Env, network_factory) -> Trainer:
             policy=network.policy_network.init(k_policy),
             value=network.value_network.init(k_value),
         )
-        env_state = wrapped.reset(jax.random.split(k_env, cfg.num_envs))
+        env_state = sharding.split_batch(wrapped.reset(jax.random.split(k_env, cfg.num_envs)), mesh)
         shapes = jax.tree.map(
             lambda x: jax.ShapeDtypeStruct(x.shape[1:], jnp.float32), env_state.obs
         )
@@ -180,6 +188,7 @@ def make_train(cfg, env: Env, network_factory) -> Trainer:
         (env_state, _), data = jax.lax.scan(
             unroll, (state.env_state, key_unroll), None, length=unrolls
         )
+        env_state = sharding.split_batch(env_state, mesh)
         # [unrolls, T, envs, ...] -> [unrolls * envs, T, ...], as brax's training step
         data = jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2), data)
         data = jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), data)
