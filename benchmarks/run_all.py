@@ -13,7 +13,7 @@ throughput (every `*_per_s` column) and accelerator memory (the process's peak s
 program's own where a script reports it) against the number of worlds, log-log, one panel per
 script that sweeps worlds. `--plot` draws it from JSON files measured before (benchmarks/measured/
 keeps the GPU ones), so a sweep too long for one machine's time limit is drawn whole from
-several calls. `--budget` bounds the whole run (a lent machine's call limit): each script gets what
+several calls. `--budget` bounds the whole run (a GPU machine's per-call time limit): each script gets what
 is left of it, and one that no time is left for is reported as not run, so the sections and rows of
 those that ran still land.
 
@@ -225,7 +225,7 @@ def _series(rows: list[dict], keys: list[str]) -> list[tuple[str, list, bool]]:
 def load_results(paths: list[Path]) -> list[dict]:
     """Scripts' --json files (or run_all's all.json) as one result per benchmark and device,
     rows of several calls concatenated and tagged with their call (`_source`), so a sweep
-    measured over several calls (a device machine lent for minutes at a time) is drawn as one."""
+    measured over several calls (a GPU machine held for minutes at a time) is drawn as one."""
     merged: dict[tuple, dict] = {}
     calls = 0
     for path in paths:
