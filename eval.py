@@ -28,6 +28,7 @@ from pathlib import Path
 import jax
 
 from mvt_jax import cli, evaluate, files, run_folder, runner, tasks, viz
+from mvt_jax import config as config_lib
 
 
 def _arguments(parser) -> None:
@@ -88,13 +89,14 @@ def evaluate_policies(args, opts) -> int:
     start = time.perf_counter()
     rows = task.score(cfg, env, acts, eval_cfg, {})
     print(
-        f"[eval] {len(acts)} policies x {opts.runs or 'default'} runs in "
-        f"{time.perf_counter() - start:.1f} s (compile included)",
+        f"[eval] {len(acts)} policies scored in {time.perf_counter() - start:.1f} s "
+        "(compile included)",
         file=sys.stderr,
     )
     print(task.format_scores(rows, eval_cfg))
     _write_json(
-        opts.json, {"task": task.name, "seed": opts.seed, "eval": _dict(eval_cfg), "rows": rows}
+        opts.json,
+        {"task": task.name, "seed": opts.seed, "eval": config_lib.to_dict(eval_cfg), "rows": rows},
     )
     return 0
 
@@ -102,30 +104,25 @@ def evaluate_policies(args, opts) -> int:
 def evaluate_run(opts) -> int:
     """The results table of a run folder, baselines measured in the same call, and a GIF of its
     best trained policy made from the environment's own frames."""
-    task, run, eval_cfg, rows, representations, policies = runner.evaluate_run(
-        opts.run_dir, opts.runs, opts.steps
-    )
-    if not representations and not policies:
+    scored = runner.evaluate_run(opts.run_dir, opts.runs, opts.steps)
+    task, run, eval_cfg, rows = scored.task, scored.run, scored.eval_cfg, scored.rows
+    if not scored.trained:
         print(f"[eval] {opts.run_dir} has no trained policy yet; scoring the baselines only")
-    described = task.describe_representations(representations)
+    described = task.describe_representations(scored.representations)
     print("\n".join(t for t in (described, task.format_scores(rows, eval_cfg)) if t))
-    env = task.eval_env(run.cfg, eval_cfg)
-    acts = runner.run_acts(run, task, env, representations, policies)
-    trained = [r for r in rows if r["policy"] in {**representations, **policies}]
+    trained = [r for r in rows if r["policy"] in scored.trained]
     best = max(trained or rows[:1], key=lambda r: r[task.score_key])["policy"]
     key = jax.random.PRNGKey(opts.seed)
-    if "pixels/rgb" in jax.eval_shape(env.reset, key).obs:  # an env that draws itself
+    if "pixels/rgb" in jax.eval_shape(scored.env.reset, key).obs:  # an env that draws itself
         steps = min(opts.gif_steps, eval_cfg.steps)
-        frames = evaluate.rollout_frames(env, acts[best], key, steps)
+        frames = evaluate.rollout_frames(scored.env, scored.acts[best], key, steps)
         gif = viz.save_gif(frames, run.figures / f"rollout-{best}.gif")
         report = run_folder.show_rollouts_in_report(run.folder)
         print(f"[eval] wrote {gif}" + (f" and showed it in {report}" if report else ""))
-    _write_json(opts.json, {"run": str(opts.run_dir), "eval": _dict(eval_cfg), "rows": rows})
+    _write_json(
+        opts.json, {"run": str(opts.run_dir), "eval": config_lib.to_dict(eval_cfg), "rows": rows}
+    )
     return 0
-
-
-def _dict(cfg) -> dict:
-    return dataclasses.asdict(cfg)
 
 
 def _write_json(path: Path | None, payload: dict) -> None:

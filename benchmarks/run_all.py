@@ -13,9 +13,9 @@ throughput (every `*_per_s` column) and accelerator memory (the process's peak s
 program's own where a script reports it) against the number of worlds, log-log, one panel per
 script that sweeps worlds. `--plot` draws it from JSON files measured before (benchmarks/measured/
 keeps the GPU ones), so a sweep too long for one machine's time limit is drawn whole from
-several calls. `--budget` bounds the whole run (a GPU machine's per-call time limit): each script gets what
-is left of it, and one that no time is left for is reported as not run, so the sections and rows of
-those that ran still land.
+several calls. `--budget` bounds the whole run (a GPU machine's per-call time limit): each script
+gets what is left of it, and one that no time is left for is reported as not run, so the sections
+and rows of those that ran still land.
 
 The `cpu` profile is sized to finish in minutes on a laptop (it checks that everything runs, its
 speeds are not the project's figures); `gpu` is the sweep the goals are stated for.

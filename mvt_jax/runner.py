@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import NamedTuple
 
 from mvt_jax import config as config_lib
 from mvt_jax import evaluate, files, run_folder, tasks
@@ -67,6 +68,10 @@ def _upgrade(folder: Path) -> dict:
     path = Path(folder) / "config.json"
     saved = json.loads(path.read_text())
     upgraded = tasks.get_task(saved.get("task", "group")).upgrade(Path(folder), saved)
+    # The shared PPO config once named the group task's encoder (moved to its task's config by
+    # the group task's upgrade; the other tasks never read it).
+    if "encoder" in upgraded.get("ppo", {}):
+        upgraded = {**upgraded, "ppo": {k: v for k, v in upgraded["ppo"].items() if k != "encoder"}}
     if upgraded != saved:
         files.write_json(path, upgraded)
     # PPO runs saved before the finished marker: the policy's policy.json, written last, was it.
@@ -112,7 +117,8 @@ def finished_representations(run: Run, task: Task) -> dict[str, Path]:
 
 
 def finished_policies(run: Run, task: Task, representations: dict[str, Path]) -> dict[str, Path]:
-    """{name: policy folder} of the run's PPO policies that finished training."""
+    """{name: PPO run folder (ppo.policy_folder of it: the policy)} of the run's PPO policies
+    that finished training."""
     names = task.policies(run.cfg, representations)
     return {n: run.policy_folder(n) for n in names if files.is_finished(run.policy_folder(n))}
 
@@ -134,11 +140,14 @@ def run_acts(run: Run, task: Task, env, representations, policies) -> dict[str, 
     return acts
 
 
-def score_run(run: Run, task: Task, representations, policies, eval_cfg=None) -> list[dict]:
-    """Every policy's scores on the same worlds, each trained policy's training time added."""
+def score_run(
+    run: Run, task: Task, representations, policies, eval_cfg=None, env=None, acts=None
+) -> list[dict]:
+    """Every policy's scores on the same worlds (`env` and its `acts`, or the task's evaluation
+    env and run_acts on it), each trained policy's training time added."""
     eval_cfg = eval_cfg or run.cfg.eval
-    env = task.eval_env(run.cfg, eval_cfg)
-    acts = run_acts(run, task, env, representations, policies)
+    env = env or task.eval_env(run.cfg, eval_cfg)
+    acts = acts or run_acts(run, task, env, representations, policies)
     rows = task.score(run.cfg, env, acts, eval_cfg, representations)
     for row in rows:
         if row["policy"] in policies:
@@ -237,15 +246,33 @@ def load_run(folder: Path) -> tuple[Task, Run, dict[str, Path], dict[str, Path]]
     return task, run, representations, finished_policies(run, task, representations)
 
 
-def evaluate_run(folder: Path, runs: int | None = None, steps: int | None = None):
-    """(task, run, eval settings, rows) of a run folder scored with `runs` episodes of `steps`
-    steps (default: the run's own settings, whose finished scores are reused)."""
+class Evaluation(NamedTuple):
+    """A run folder scored (runner.evaluate_run): its task, run, settings and rows, and the env
+    and policies they were scored with (for a rollout GIF without loading them again)."""
+
+    task: Task
+    run: Run
+    eval_cfg: object
+    rows: list[dict]
+    env: object
+    acts: dict[str, evaluate.StateAct]
+    representations: dict[str, Path]
+    trained: tuple[str, ...]  # the representations that act and the PPO policies
+
+
+def evaluate_run(folder: Path, runs: int | None = None, steps: int | None = None) -> Evaluation:
+    """A run folder scored with `runs` episodes of `steps` steps (default: the run's own
+    settings, whose finished scores are reused)."""
     task, run, representations, policies = load_run(folder)
     eval_cfg = task.eval_config(run.cfg, runs, steps)
     eval_cfg.validate()
+    env = task.eval_env(run.cfg, eval_cfg)
+    acts = run_acts(run, task, env, representations, policies)
     done = stage_record(run.folder, "evaluate", run.cfg) is not None
     if done and eval_cfg == run.cfg.eval:
         rows = json.loads((run.folder / EVAL_FILE).read_text())["rows"]
     else:
-        rows = score_run(run, task, representations, policies, eval_cfg)
-    return task, run, eval_cfg, rows, representations, policies
+        rows = score_run(run, task, representations, policies, eval_cfg, env, acts)
+    baselines = task.baselines(run.cfg, env)
+    trained = tuple(name for name in acts if name not in baselines)
+    return Evaluation(task, run, eval_cfg, rows, env, acts, representations, trained)

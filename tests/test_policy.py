@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from brax.training.acme import running_statistics
 from target_env import TINY, TargetEnv
 
 from mvt_jax import compat, evaluate, files
@@ -152,7 +153,7 @@ def test_a_loaded_policy_reproduces_the_saved_actions(trained):
     network = ppo.network_factory(TINY)(
         {"state": (1,)},
         1,
-        preprocess_observations_fn=ppo.running_statistics.normalize,
+        preprocess_observations_fn=running_statistics.normalize,
     )
     reference = ppo.ppo_networks.make_inference_fn(network)(params, deterministic=True)
     np.testing.assert_array_equal(actions, reference(obs, jax.random.PRNGKey(1))[0])

@@ -27,7 +27,6 @@ import numpy as np
 import orbax.checkpoint as ocp
 from brax.envs.base import Env, State, Wrapper
 from brax.envs.wrappers import training as brax_training
-from brax.training.acme import running_statistics
 from brax.training.agents.ppo import checkpoint as ppo_checkpoint
 from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import networks_vision
@@ -532,9 +531,8 @@ def load_checkpoint_policy(checkpoint: Path, cfg: PPOConfig, env, deterministic:
 
 
 def _policy(cfg: PPOConfig, observation_size, action_size: int, params, deterministic: bool):
-    kwargs = {}
-    if cfg.normalize_observations:
-        kwargs["preprocess_observations_fn"] = running_statistics.normalize
-    network = network_factory(cfg)(observation_size, action_size, **kwargs)
+    network = ppo_loop.build_network(
+        network_factory(cfg), observation_size, action_size, cfg.normalize_observations
+    )
     inference = ppo_networks.make_inference_fn(network)(params, deterministic=deterministic)
     return (lambda obs, rng: inference(obs, rng)[0]), params

@@ -101,6 +101,13 @@ def learning_rate(cfg, total_iterations: int):
     return optax.piecewise_constant_schedule(cfg.learning_rate, {switch: ratio})
 
 
+def build_network(network_factory, observation_size, action_size: int, normalize: bool):
+    """brax's PPO networks for these observations, reading them through the running-statistics
+    normaliser when `normalize` (the same networks for training and for a reloaded policy)."""
+    kwargs = {"preprocess_observations_fn": running_statistics.normalize} if normalize else {}
+    return network_factory(observation_size, action_size, **kwargs)
+
+
 def make_train(cfg, env: Env, network_factory, mesh="auto") -> Trainer:
     """The PPO program of `cfg` (a mvt_jax.policy.ppo.PPOConfig) on `env` (one world; wrapped
     here in brax's training wrappers), with the networks of `network_factory`.
@@ -114,12 +121,8 @@ def make_train(cfg, env: Env, network_factory, mesh="auto") -> Trainer:
     sharding.check_batch(cfg.num_envs, mesh, "ppo.num_envs")
     total = iterations(cfg)
     wrapped = brax_training.wrap(env, episode_length=cfg.episode_length, action_repeat=1)
-    obs_shape = jax.tree.map(lambda s: s, env.observation_size)
-    normalize = running_statistics.normalize if cfg.normalize_observations else None
-    network = network_factory(
-        obs_shape,
-        env.action_size,
-        **({"preprocess_observations_fn": normalize} if normalize else {}),
+    network = build_network(
+        network_factory, env.observation_size, env.action_size, cfg.normalize_observations
     )
     make_policy = ppo_networks.make_inference_fn(network)
     clip = [optax.clip_by_global_norm(cfg.max_grad_norm)] if cfg.max_grad_norm > 0 else []
@@ -274,14 +277,15 @@ def train_to_folder(
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path, progress = folder / CHECKPOINT, folder / "progress.jsonl"
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(seed))
+    key = jax.random.PRNGKey(seed)
     earlier = 0.0
-    if path.exists():
-        state = load_state(path, state)
+    if path.exists():  # only the structure of a fresh state is needed: no env reset to run
+        state = load_state(path, jax.eval_shape(trainer.init, key))
         kept, _ = files.keep_jsonl(progress, lambda r: r["iteration"] <= int(state.iteration))
         earlier = max((r["seconds"] for r in kept), default=0.0)
         print(f"[ppo] resuming at iteration {int(state.iteration)} from {path}")
     else:
+        state = jax.jit(trainer.init)(key)
         files.keep_jsonl(progress, lambda r: False)
     done = int(state.iteration) // chunk_iterations(cfg)
     start, saved = time.perf_counter() - earlier, time.perf_counter()

@@ -513,12 +513,6 @@ class PegTask(Task):
     presets = PRESETS
     score_key = "success_at_end"
 
-    def upgrade(self, folder: Path, saved: dict) -> dict:
-        """Run folders written while the shared PPO config named the group task's encoder."""
-        saved = json.loads(json.dumps(saved))
-        saved.get("ppo", {}).pop("encoder", None)
-        return saved
-
     # --- stages ---------------------------------------------------------------------------
     def collect(self, run: Run) -> Dataset:
         """The dataset's shards (collected, or read back); only its summary when every
